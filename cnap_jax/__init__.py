@@ -1,0 +1,1 @@
+"""Continuous Neural Algorithmic Planners (CNAP) in JAX/Flax."""
