@@ -1,0 +1,124 @@
+"""Agents: the interface the PPO loop trains, and the paper's PPO Baseline.
+
+An agent is a pair of pure functions over one unbatched observation, vmapped by the caller:
+
+* `init(key, observation_size) -> params`
+* `apply(params, obs [O], key) -> AgentOutput(logits [D, N], value [], aux)`
+
+plus `auxiliary_loss`, a term added to the PPO loss (CNAP's transition model loss; zero
+for the baseline). `key` is the per-transition randomness an agent may use to act (CNAP
+samples its planning tree with it); the loop stores it so that the update evaluates
+exactly the network that acted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Protocol
+
+import flax.linen as nn
+from flax.linen.initializers import orthogonal
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Params = Any
+
+
+@flax.struct.dataclass
+class AgentOutput:
+    """What an agent computes for one observation.
+
+    Attributes:
+      logits: `[D, N]` logits of the factorized categorical policy.
+      value: `[]` state-value estimate.
+      aux: agent-specific diagnostics (scalars), averaged into `train/` metrics.
+    """
+
+    logits: jax.Array
+    value: jax.Array
+    aux: dict[str, jax.Array]
+
+
+class Agent(Protocol):
+    """The interface shared by the PPO Baseline and CNAP."""
+
+    def init(self, key: jax.Array, observation_size: int) -> Params: ...
+
+    def apply(self, params: Params, obs: jax.Array, key: jax.Array) -> AgentOutput: ...
+
+    def auxiliary_loss(
+        self, params: Params, obs: jax.Array, bins: jax.Array, next_obs: jax.Array, key: jax.Array
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """A loss on a minibatch of transitions `obs [M, O]`, `bins [M, D]`, `next_obs [M, O]`."""
+        ...
+
+
+class Encoder(nn.Module):
+    """z: the paper's 3-layer tanh MLP from an observation `[O]` to an embedding `[k]`."""
+
+    hidden_size: int
+    embedding_size: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        x = obs
+        for width in (self.hidden_size, self.hidden_size, self.embedding_size):
+            x = nn.tanh(nn.Dense(width, kernel_init=orthogonal(np.sqrt(2)))(x))
+        return x
+
+
+class PolicyValueHeads(nn.Module):
+    """Linear policy head (D*N logits) and linear value head on features `[..., F]`."""
+
+    action_dim: int
+    num_bins: int
+
+    @nn.compact
+    def __call__(self, features: jax.Array) -> tuple[jax.Array, jax.Array]:
+        logits = nn.Dense(self.action_dim * self.num_bins, kernel_init=orthogonal(0.01), name="policy")(features)
+        value = nn.Dense(1, kernel_init=orthogonal(1.0), name="value")(features)
+        return logits.reshape(features.shape[:-1] + (self.action_dim, self.num_bins)), value[..., 0]
+
+
+class BaselineNetwork(nn.Module):
+    """The PPO Baseline: Encoder, then the heads read the embedding alone."""
+
+    action_dim: int
+    num_bins: int
+    hidden_size: int
+    embedding_size: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        embedding = Encoder(self.hidden_size, self.embedding_size, name="encoder")(obs)
+        return PolicyValueHeads(self.action_dim, self.num_bins, name="heads")(embedding)
+
+
+@dataclasses.dataclass(frozen=True)
+class BaselineAgent:
+    """The paper's PPO Baseline agent: CNAP without the executor."""
+
+    action_dim: int
+    num_bins: int
+    hidden_size: int
+    embedding_size: int
+
+    @property
+    def network(self) -> BaselineNetwork:
+        return BaselineNetwork(self.action_dim, self.num_bins, self.hidden_size, self.embedding_size)
+
+    def init(self, key: jax.Array, observation_size: int) -> Params:
+        return self.network.init(key, jnp.zeros((observation_size,), jnp.float32))
+
+    def apply(self, params: Params, obs: jax.Array, key: jax.Array) -> AgentOutput:
+        del key  # The baseline is deterministic given the observation.
+        logits, value = self.network.apply(params, obs)
+        return AgentOutput(logits=logits, value=value, aux={})
+
+    def auxiliary_loss(
+        self, params: Params, obs: jax.Array, bins: jax.Array, next_obs: jax.Array, key: jax.Array
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        del params, obs, bins, next_obs, key
+        return jnp.zeros((), jnp.float32), {}

@@ -1,0 +1,381 @@
+"""The jitted PPO loop: `make_train(config) -> Trainer`, whose `train(key)` is one program.
+
+Each scan body is a top-level function so that a test can call it alone:
+
+* `rollout_step`: one environment step of all envs, `jax.lax.scan`-ned over the unroll.
+* `minibatch_step`: one gradient step on a minibatch.
+* `train_iteration`: one rollout, GAE, then epochs x minibatches of updates.
+
+`Trainer.train(key)` scans `train_iteration`; `jax.vmap(trainer.train)(keys)` trains
+several seeds in one compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from cnap_jax import distributions
+from cnap_jax.config import ConfigError, NormalizationConfig, TrainConfig, validate
+from cnap_jax.discretization import bins_to_actions
+from cnap_jax.envs import EnvState, VectorEnv, make_env
+from cnap_jax.losses import compute_gae, ppo_loss
+from cnap_jax.networks import Agent, BaselineAgent, Params
+from cnap_jax.normalization import RewardScaler, RunningMeanStd
+
+Metrics = dict[str, jax.Array]
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a training run carries from one update to the next.
+
+    Attributes:
+      params: agent parameters.
+      opt_state: optimizer state.
+      obs_stats: running observation statistics, `[O]`.
+      reward_scaler: running return statistics and per-env discounted returns `[B]`.
+      env_state: the batched environments, leading axis `[B]`.
+      key: PRNG key of the run.
+      update: `[]` int32, updates done so far.
+    """
+
+    params: Params
+    opt_state: optax.OptState
+    obs_stats: RunningMeanStd
+    reward_scaler: RewardScaler
+    env_state: EnvState
+    key: jax.Array
+    update: jax.Array
+
+
+@flax.struct.dataclass
+class Transition:
+    """One step of all envs, `[B, ...]` (a rollout stacks them to `[T, B, ...]`).
+
+    Attributes:
+      obs: `[B, O]` normalized observation acted on.
+      agent_key: `[B, 2]` the key the agent acted with, so the update replays the same network.
+      bins: `[B, D]` int32 chosen bins.
+      log_prob: `[B]` log-probability of `bins` at acting time.
+      value: `[B]` V(obs) at acting time.
+      next_obs: `[B, O]` normalized observation reached, before auto-reset.
+      next_value: `[B]` V(next_obs), the bootstrap of a time-limited episode.
+      reward: `[B]` (scaled) reward.
+      terminated: `[B]` bool, next_obs is terminal.
+      done: `[B]` bool, the episode ended (terminated or truncated).
+      completed_return: `[B]` undiscounted return of an episode that ended here, else 0.
+      completed_length: `[B]` int32 length of an episode that ended here, else 0.
+      agent_aux: agent diagnostics `[B]` each.
+    """
+
+    obs: jax.Array
+    agent_key: jax.Array
+    bins: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    next_obs: jax.Array
+    next_value: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    done: jax.Array
+    completed_return: jax.Array
+    completed_length: jax.Array
+    agent_aux: Metrics
+
+
+@flax.struct.dataclass
+class Batch:
+    """A flat batch of training samples `[M, ...]` for the PPO update."""
+
+    obs: jax.Array
+    agent_key: jax.Array
+    bins: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    next_obs: jax.Array
+    advantage: jax.Array
+    target: jax.Array
+
+
+@flax.struct.dataclass
+class OptimizationState:
+    """What `minibatch_step` carries: parameters, optimizer state and a key."""
+
+    params: Params
+    opt_state: optax.OptState
+    key: jax.Array
+
+
+def make_agent(config: TrainConfig, action_dim: int) -> Agent:
+    """The agent named by `config.agent.kind`."""
+    agent = config.agent
+    if agent.kind != "ppo":
+        raise ConfigError(f"agent.kind {agent.kind!r} is not implemented yet.")
+    return BaselineAgent(
+        action_dim=action_dim,
+        num_bins=agent.num_bins,
+        hidden_size=agent.hidden_size,
+        embedding_size=agent.embedding_size,
+    )
+
+
+def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
+    """Adam with global-norm clipping and, optionally, a linear decay to zero."""
+    ppo = config.ppo
+    learning_rate: Any = ppo.learning_rate
+    if ppo.anneal_learning_rate:
+        gradient_steps = ppo.num_updates * ppo.num_epochs * ppo.num_minibatches
+        learning_rate = optax.linear_schedule(ppo.learning_rate, 0.0, gradient_steps)
+    return optax.chain(
+        optax.clip_by_global_norm(ppo.max_grad_norm),
+        optax.adam(learning_rate, eps=ppo.adam_eps),
+    )
+
+
+def normalize_observations(stats: RunningMeanStd, obs: jax.Array, config: NormalizationConfig) -> jax.Array:
+    """Observations as the agent sees them: standardized and clipped, or unchanged."""
+    return stats.normalize(obs, config.clip) if config.observations else obs
+
+
+def rollout_step(
+    state: TrainState, _: Any, *, agent: Agent, env: VectorEnv, config: TrainConfig
+) -> tuple[TrainState, Transition]:
+    """Acts in every env once and records the transition."""
+    num_envs = env.num_envs
+    key, act_key, sample_key, bootstrap_key = jax.random.split(state.key, 4)
+    batched_apply = jax.vmap(agent.apply, in_axes=(None, 0, 0))
+
+    obs = normalize_observations(state.obs_stats, state.env_state.obs, config.normalization)
+    agent_keys = jax.random.split(act_key, num_envs)
+    output = batched_apply(state.params, obs, agent_keys)
+    bins = jax.vmap(distributions.sample)(jax.random.split(sample_key, num_envs), output.logits)
+    log_prob = jax.vmap(distributions.log_prob)(output.logits, bins)
+    actions = bins_to_actions(bins, env.action_spec.low, env.action_spec.high, config.agent.num_bins)
+
+    env_state = env.step(state.env_state, actions)
+    done = env_state.terminated | env_state.truncated
+    obs_stats = state.obs_stats.update(env_state.obs) if config.normalization.observations else state.obs_stats
+    reward = env_state.reward
+    reward_scaler = state.reward_scaler
+    if config.normalization.rewards:
+        reward_scaler, reward = reward_scaler.update_and_scale(
+            reward, done, config.ppo.gamma, config.normalization.clip
+        )
+    next_obs = normalize_observations(obs_stats, env_state.final_obs, config.normalization)
+    next_value = batched_apply(state.params, next_obs, jax.random.split(bootstrap_key, num_envs)).value
+
+    transition = Transition(
+        obs=obs,
+        agent_key=agent_keys,
+        bins=bins,
+        log_prob=log_prob,
+        value=output.value,
+        next_obs=next_obs,
+        next_value=next_value,
+        reward=reward,
+        terminated=env_state.terminated,
+        done=done,
+        completed_return=env_state.completed_return,
+        completed_length=env_state.completed_length,
+        agent_aux=output.aux,
+    )
+    new_state = state.replace(obs_stats=obs_stats, reward_scaler=reward_scaler, env_state=env_state, key=key)
+    return new_state, transition
+
+
+def loss_fn(
+    params: Params, batch: Batch, key: jax.Array, *, agent: Agent, config: TrainConfig
+) -> tuple[jax.Array, Metrics]:
+    """PPO loss plus the agent's auxiliary loss on a minibatch `[M]`."""
+    ppo = config.ppo
+    output = jax.vmap(agent.apply, in_axes=(None, 0, 0))(params, batch.obs, batch.agent_key)
+    log_probs = jax.vmap(distributions.log_prob)(output.logits, batch.bins)
+    entropies = jax.vmap(distributions.entropy)(output.logits)
+    advantages = batch.advantage
+    if ppo.normalize_advantages:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+    terms = ppo_loss(
+        log_probs=log_probs,
+        old_log_probs=batch.log_prob,
+        advantages=advantages,
+        values=output.value,
+        old_values=batch.value,
+        targets=batch.target,
+        entropies=entropies,
+        clip_eps=ppo.clip_eps,
+        value_coef=ppo.value_coef,
+        entropy_coef=ppo.entropy_coef,
+        clip_value_loss=ppo.clip_value_loss,
+    )
+    auxiliary, auxiliary_metrics = agent.auxiliary_loss(params, batch.obs, batch.bins, batch.next_obs, key)
+    total = terms.total + auxiliary
+    metrics = {
+        "loss/total": total,
+        "loss/policy": terms.policy,
+        "loss/value": terms.value,
+        "loss/entropy": terms.entropy,
+        "loss/approx_kl": terms.approx_kl,
+        "loss/clip_fraction": terms.clip_fraction,
+        "loss/ratio_mean": jnp.exp(log_probs - batch.log_prob).mean(),
+        "loss/ratio_max_deviation": jnp.abs(jnp.exp(log_probs - batch.log_prob) - 1).max(),
+        **auxiliary_metrics,
+    }
+    return total, metrics
+
+
+def minibatch_step(
+    state: OptimizationState,
+    minibatch: Batch,
+    *,
+    agent: Agent,
+    optimizer: optax.GradientTransformation,
+    config: TrainConfig,
+) -> tuple[OptimizationState, Metrics]:
+    """One gradient step on one minibatch."""
+    key, loss_key = jax.random.split(state.key)
+    grad_fn = jax.grad(functools.partial(loss_fn, agent=agent, config=config), has_aux=True)
+    grads, metrics = grad_fn(state.params, minibatch, loss_key)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    metrics["loss/grad_norm"] = optax.tree.norm(grads)
+    return OptimizationState(params=params, opt_state=opt_state, key=key), metrics
+
+
+def make_batch(transitions: Transition, config: TrainConfig) -> Batch:
+    """GAE over a `[T, B]` rollout, flattened to `[T * B]` samples."""
+    advantages, targets = compute_gae(
+        rewards=transitions.reward,
+        values=transitions.value,
+        next_values=transitions.next_value,
+        terminated=transitions.terminated,
+        done=transitions.done,
+        gamma=config.ppo.gamma,
+        gae_lambda=config.ppo.gae_lambda,
+    )
+    batch = Batch(
+        obs=transitions.obs,
+        agent_key=transitions.agent_key,
+        bins=transitions.bins,
+        log_prob=transitions.log_prob,
+        value=transitions.value,
+        next_obs=transitions.next_obs,
+        advantage=advantages,
+        target=targets,
+    )
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batch)
+
+
+def episode_metrics(transitions: Transition) -> Metrics:
+    """Mean return and length of the episodes that ended during a rollout (NaN if none)."""
+    count = transitions.done.sum()
+    mean = lambda x: jnp.where(count > 0, x.sum() / jnp.maximum(count, 1), jnp.nan)  # noqa: E731
+    metrics = {
+        "train/episode_return": mean(transitions.completed_return),
+        "train/episode_length": mean(transitions.completed_length.astype(jnp.float32)),
+        "train/episodes": count.astype(jnp.float32),
+    }
+    metrics.update({f"train/{name}": value.mean() for name, value in transitions.agent_aux.items()})
+    return metrics
+
+
+def train_iteration(
+    state: TrainState,
+    _: Any,
+    *,
+    agent: Agent,
+    env: VectorEnv,
+    optimizer: optax.GradientTransformation,
+    config: TrainConfig,
+) -> tuple[TrainState, Metrics]:
+    """One PPO iteration: a rollout of `unroll_length` steps, then epochs x minibatches."""
+    ppo = config.ppo
+    state, transitions = jax.lax.scan(
+        functools.partial(rollout_step, agent=agent, env=env, config=config), state, None, ppo.unroll_length
+    )
+    batch = make_batch(transitions, config)
+
+    def epoch(optimization: OptimizationState, _: Any) -> tuple[OptimizationState, Metrics]:
+        key, permutation_key = jax.random.split(optimization.key)
+        permutation = jax.random.permutation(permutation_key, ppo.batch_size)
+        minibatches = jax.tree.map(
+            lambda x: x[permutation].reshape((ppo.num_minibatches, ppo.minibatch_size) + x.shape[1:]), batch
+        )
+        step = functools.partial(minibatch_step, agent=agent, optimizer=optimizer, config=config)
+        return jax.lax.scan(step, optimization.replace(key=key), minibatches)
+
+    key, optimization_key = jax.random.split(state.key)
+    optimization = OptimizationState(params=state.params, opt_state=state.opt_state, key=optimization_key)
+    optimization, loss_metrics = jax.lax.scan(epoch, optimization, None, ppo.num_epochs)
+
+    update = state.update + 1
+    metrics = {name: value.mean() for name, value in loss_metrics.items()}
+    # The first minibatch of the first epoch sees the parameters that acted.
+    metrics["loss/first_ratio_mean"] = loss_metrics["loss/ratio_mean"][0, 0]
+    metrics["loss/first_ratio_max_deviation"] = loss_metrics["loss/ratio_max_deviation"][0, 0]
+    metrics.update(episode_metrics(transitions))
+    metrics["train/env_steps"] = (update * ppo.batch_size).astype(jnp.float32)
+    new_state = state.replace(params=optimization.params, opt_state=optimization.opt_state, key=key, update=update)
+    return new_state, metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainer:
+    """A compiled-once training program for one configuration.
+
+    `init(key)` builds the train state, `run(state, num_updates)` continues it by
+    `num_updates` PPO iterations, and `train(key)` is the whole run. All three are pure
+    and jittable; vmap them over keys to train several seeds at once.
+    """
+
+    config: TrainConfig
+    env: VectorEnv
+    agent: Agent
+    optimizer: optax.GradientTransformation
+
+    def init(self, key: jax.Array) -> TrainState:
+        params_key, env_key, run_key = jax.random.split(key, 3)
+        params = self.agent.init(params_key, self.env.observation_size)
+        env_state = self.env.reset(env_key)
+        obs_stats = RunningMeanStd.create((self.env.observation_size,))
+        if self.config.normalization.observations:
+            obs_stats = obs_stats.update(env_state.obs)
+        return TrainState(
+            params=params,
+            opt_state=self.optimizer.init(params),
+            obs_stats=obs_stats,
+            reward_scaler=RewardScaler.create(self.env.num_envs),
+            env_state=env_state,
+            key=run_key,
+            update=jnp.zeros((), jnp.int32),
+        )
+
+    def run(self, state: TrainState, num_updates: int) -> tuple[TrainState, Metrics]:
+        """Continues `state` by `num_updates` iterations; metrics are stacked `[num_updates]`."""
+        iteration = functools.partial(
+            train_iteration, agent=self.agent, env=self.env, optimizer=self.optimizer, config=self.config
+        )
+        return jax.lax.scan(iteration, state, None, num_updates)
+
+    def train(self, key: jax.Array) -> tuple[TrainState, Metrics]:
+        return self.run(self.init(key), self.config.ppo.num_updates)
+
+
+def make_train(config: TrainConfig) -> Trainer:
+    """Validates `config` and builds its Trainer (nothing is compiled yet)."""
+    validate(config)
+    env = make_env(config.env, config.ppo.num_envs, config.episode_length)
+    agent = make_agent(config, env.action_spec.dim)
+    return Trainer(config=config, env=env, agent=agent, optimizer=make_optimizer(config))
+
+
+if __name__ == "__main__":
+    from cnap_jax.cli import main
+
+    raise SystemExit(main())

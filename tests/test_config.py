@@ -1,0 +1,54 @@
+import dataclasses
+
+import pytest
+
+from cnap_jax.config import ENVS, PRESETS, ConfigError, preset, validate
+
+
+@pytest.mark.parametrize("env", ENVS)
+@pytest.mark.parametrize("name", PRESETS)
+def test_presets_are_valid(env, name):
+    validate(preset(env, name))
+
+
+def test_paper_presets_follow_the_paper():
+    mountaincar = preset("mountaincar", "paper")
+    assert mountaincar.agent.num_bins == 10
+    assert mountaincar.ppo.num_envs == 5 and mountaincar.ppo.num_updates == 20
+    assert mountaincar.ppo.num_epochs == 1 and mountaincar.ppo.learning_rate == 1e-3
+    humanoid = preset("humanoid", "paper")
+    assert humanoid.agent.num_bins == 11
+    assert humanoid.ppo.batch_size == 2048 and humanoid.ppo.num_minibatches == 32
+    assert humanoid.ppo.total_steps == 1_000_000
+
+
+def with_ppo(**changes):
+    config = preset("mountaincar")
+    return dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, **changes))
+
+
+@pytest.mark.parametrize(
+    "config, field",
+    [
+        (lambda: dataclasses.replace(preset("mountaincar"), agent=dataclasses.replace(preset("mountaincar").agent, num_bins=1)), "agent.num_bins"),
+        (lambda: with_ppo(learning_rate=-1e-3), "ppo.learning_rate"),
+        (lambda: with_ppo(num_minibatches=7), "ppo.num_minibatches"),
+        (lambda: with_ppo(total_steps=10), "ppo.total_steps"),
+        (lambda: with_ppo(gamma=1.5), "ppo.gamma"),
+        (lambda: dataclasses.replace(preset("mountaincar"), env="cartpole"), "env"),
+        (lambda: dataclasses.replace(preset("mountaincar"), num_seeds=0), "num_seeds"),
+    ],
+)
+def test_invalid_values_name_the_field(config, field):
+    with pytest.raises(ConfigError) as error:
+        validate(config())
+    message = str(error.value)
+    assert message.startswith(field + " ")
+    assert message.count(".") >= 1 and "\n" not in message
+
+
+def test_unknown_preset_and_env():
+    with pytest.raises(ConfigError, match="preset must be one of paper, fast"):
+        preset("mountaincar", "slow")
+    with pytest.raises(ConfigError, match="env must be one of mountaincar"):
+        preset("cartpole")
