@@ -46,8 +46,18 @@ class Args:
     """Minibatches per epoch."""
     updates: int = 5
     """Timed PPO iterations (after one compile call of the same length)."""
+    agent: str = "ppo"
+    """cnap_jax agent: ppo (the baseline) or cnap."""
+    sampler: str = "manual_gaussian"
+    """CNAP neighbour sampler."""
+    neighbours: int = 10
+    """CNAP: K."""
+    gnn_steps: int = 1
+    """CNAP: d."""
     skip_brax: bool = False
     """Measure only cnap_jax and the physics."""
+    skip_physics: bool = False
+    """Do not measure the physics and VectorEnv rates."""
     json_out: str | None = None
     """Also write the results as JSON here."""
 
@@ -100,7 +110,11 @@ def cnap_jax_steps_per_second(args: Args) -> float:
         num_epochs=args.num_epochs,
         num_minibatches=args.num_minibatches,
     )
-    config = TrainConfig(env=args.env, agent=AgentConfig(num_bins=11, hidden_size=64, embedding_size=64), ppo=ppo)
+    agent = AgentConfig(
+        kind=args.agent, num_bins=11, hidden_size=64, embedding_size=64, sampler=args.sampler,
+        num_neighbours=args.neighbours, gnn_steps=args.gnn_steps,
+    )
+    config = TrainConfig(env=args.env, agent=agent, ppo=ppo)
     trainer = make_train(config)
     run = jax.jit(functools.partial(trainer.run, num_updates=args.updates))
     state = blocked(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
@@ -158,17 +172,16 @@ def brax_steps_per_second(args: Args) -> float:
 
 def main(args: Args) -> None:
     device = jax.devices()[0]
-    results = {
-        "env": args.env,
-        "num_envs": args.num_envs,
-        "unroll_length": args.unroll_length,
-        "device": device.device_kind,
-        "jax": jax.__version__,
-    }
-    results["physics_sps"] = physics_steps_per_second(args.env, args.num_envs, args.unroll_length * args.updates)
-    results["vector_env_sps"] = vector_env_steps_per_second(args.env, args.num_envs, args.unroll_length * args.updates)
+    results = dataclasses.asdict(args) | {"device": device.device_kind, "jax": jax.__version__}
     results["cnap_jax_sps"] = cnap_jax_steps_per_second(args)
-    results["physics_over_cnap_jax"] = results["physics_sps"] / results["cnap_jax_sps"]
+    # Measured right after cnap_jax's run, so that it is that run's peak.
+    memory = device.memory_stats() or {}
+    results["cnap_jax_peak_bytes"] = memory.get("peak_bytes_in_use")
+    if not args.skip_physics:
+        steps = args.unroll_length * args.updates
+        results["physics_sps"] = physics_steps_per_second(args.env, args.num_envs, steps)
+        results["vector_env_sps"] = vector_env_steps_per_second(args.env, args.num_envs, steps)
+        results["physics_over_cnap_jax"] = results["physics_sps"] / results["cnap_jax_sps"]
     if not args.skip_brax:
         results["brax_sps"] = brax_steps_per_second(args)
         results["cnap_jax_over_brax"] = results["cnap_jax_sps"] / results["brax_sps"]

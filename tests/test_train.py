@@ -113,11 +113,12 @@ def test_unknown_env_fails_before_compiling():
         make_train(dataclasses.replace(tiny_config(), env="cartpole"))
 
 
-@pytest.mark.slow
-def test_baseline_learns_pendulum_like_task():
-    """The baseline must really learn: MountainCar's action-cost optimum (return near 0)."""
-    config = dataclasses.replace(preset("mountaincar", "paper"), num_seeds=1)
-    trainer = make_train(config)
-    _, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+def test_baseline_learns_to_save_action_cost_on_mountaincar():
+    """The paper's budget is enough to learn MountainCar's local optimum: random bins cost
+    about -40 per episode, a policy that learned to push softly costs a few points."""
+    trainer = make_train(preset("mountaincar", "paper"))
+    _, metrics = jax.jit(jax.vmap(trainer.train))(jax.random.split(jax.random.PRNGKey(0), 2))
     returns = np.asarray(metrics["train/episode_return"])
-    assert np.nanmean(returns[-3:]) > np.nanmean(returns[:3])
+    first, last = returns[:, 0], returns[:, -1]
+    assert (first < -25).all(), first
+    assert (last > -8).all(), last

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Every GPU measurement of benchmarks/RESULTS.md in one call, each step time-boxed.
+# Usage: OUT=/some/dir bash benchmarks/gpu_suite.sh   (results.jsonl and suite.log land in $OUT)
+set -u
+OUT=${OUT:-/tmp/gpu_suite}
+mkdir -p "$OUT" /tmp/gpu_suite_logs
+export PYTHONUNBUFFERED=1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/suite.log"
+
+step() {  # step NAME SECONDS COMMAND...: runs COMMAND under a time limit and keeps its log's tail.
+  local name=$1 limit=$2
+  shift 2
+  local start=$SECONDS
+  timeout "$limit" "$@" > "/tmp/gpu_suite_logs/$name.log" 2>&1
+  local status=$?
+  { echo "== $name: exit $status after $((SECONDS - start)) s: $*"; grep -v -i "warn\|warp" "/tmp/gpu_suite_logs/$name.log" | tr '\r' '\n' | tail -n 25; } >> "$OUT/suite.log"
+}
+
+bench() {  # bench NAME SECONDS ARGS...: a throughput.py run whose JSON joins results.jsonl.
+  local name=$1 limit=$2
+  shift 2
+  step "$name" "$limit" python3 benchmarks/throughput.py --env humanoid --num-envs 2048 --json-out "/tmp/gpu_suite_logs/$name.json" "$@"
+  [ -f "/tmp/gpu_suite_logs/$name.json" ] && { tr -d '\n' < "/tmp/gpu_suite_logs/$name.json"; echo; } >> "$OUT/results.jsonl"
+}
+
+bench ppo 170 --skip-brax
+bench cnap_d1 120 --agent cnap --skip-brax --skip-physics
+step pretrain_erdos_renyi 70 python3 -m cnap_jax.pretrain --graph erdos_renyi --out /tmp/gpu_suite_executor
+step train_humanoid_fast 110 python3 -m cnap_jax.train --env humanoid --preset fast --total-steps 655360 --eval-episodes 16 --out /tmp/gpu_suite_runs
+bench cnap_d2 60 --agent cnap --gnn-steps 2 --updates 1 --skip-brax --skip-physics
+bench cnap_d3 60 --agent cnap --gnn-steps 3 --updates 1 --skip-brax --skip-physics
+cat "$OUT/results.jsonl" >> "$OUT/suite.log" 2>/dev/null

@@ -1,0 +1,91 @@
+"""Data-parallel scaling: training env-steps per second on 1, 2, 4, ... devices of one host.
+
+Each device count n trains `envs_per_device * n` environments with the environments sharded
+over the first n devices (`cnap_jax.parallel`, `data` mode), so that the per-device work
+stays fixed; one JSON line per n gives env-steps/s, the speed-up over one device and the
+peak memory of each device used. Compilation is excluded.
+
+  python benchmarks/scaling.py --env humanoid --envs-per-device 2048 --agent cnap
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+
+import jax
+import tyro
+
+from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
+from cnap_jax.parallel import make_mesh, parallel_functions
+from cnap_jax.train import make_train
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Scaling benchmark settings."""
+
+    env: str = "humanoid"
+    """Environment."""
+    agent: str = "ppo"
+    """ppo or cnap (K = 10, 1 GNN step, Manual-Gaussian)."""
+    envs_per_device: int = 2048
+    """Environments on each device."""
+    unroll_length: int = 160
+    """Steps per env per rollout (the fast preset's)."""
+    num_epochs: int = 8
+    """PPO epochs per rollout."""
+    num_minibatches: int = 32
+    """Minibatches per epoch."""
+    updates: int = 3
+    """Timed PPO iterations."""
+    max_devices: int = 0
+    """Largest device count to try (0: all devices)."""
+
+
+def device_counts(available: int) -> list[int]:
+    counts, n = [], 1
+    while n <= available:
+        counts.append(n)
+        n *= 2
+    return counts
+
+
+def measure(args: Args, num_devices: int) -> dict:
+    num_envs = args.envs_per_device * num_devices
+    config = TrainConfig(
+        env=args.env,
+        agent=AgentConfig(kind=args.agent, num_bins=11, hidden_size=64, embedding_size=64),
+        ppo=PPOConfig(
+            total_steps=args.updates * num_envs * args.unroll_length,
+            num_envs=num_envs,
+            unroll_length=args.unroll_length,
+            num_epochs=args.num_epochs,
+            num_minibatches=args.num_minibatches,
+        ),
+    )
+    trainer = make_train(config)
+    keys = jax.random.split(jax.random.PRNGKey(0), 1)
+    init, run = parallel_functions(trainer, keys, make_mesh(num_devices), "data", args.updates)
+    states, _ = jax.block_until_ready(run(init(keys)))
+    start = time.perf_counter()
+    jax.block_until_ready(run(states))
+    elapsed = time.perf_counter() - start
+    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use") for d in jax.devices()[:num_devices]]
+    return {"devices": num_devices, "num_envs": num_envs, "sps": args.updates * config.ppo.batch_size / elapsed, "peak_bytes": peaks}
+
+
+def main(args: Args) -> None:
+    available = jax.device_count() if args.max_devices == 0 else min(args.max_devices, jax.device_count())
+    first = None
+    for n in device_counts(available):
+        result = measure(args, n) | {"env": args.env, "agent": args.agent, "device": jax.devices()[0].device_kind}
+        first = first or result["sps"]
+        result["speedup"] = result["sps"] / first
+        result["efficiency"] = result["speedup"] / n
+        print(json.dumps(result), flush=True)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))

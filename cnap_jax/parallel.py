@@ -1,0 +1,111 @@
+"""Training on several devices: environments sharded over a mesh, or seeds placed per device.
+
+One code path for any number of devices: a run is the same jitted, seed-vmapped program as on
+one device, with `jax.sharding` annotations on its inputs and outputs, and XLA partitions it.
+
+* `data` mode: the environments (and everything with their batch axis: env state, per-env
+  RNG keys, the reward scaler's per-env returns) are split along the mesh's one axis;
+  parameters, optimizer state and normalizer statistics are replicated. The gradient of the
+  global minibatch and the statistics of the global batch are reduced across devices by the
+  partitioned program, so a run on n devices computes what the run on one device computes.
+* `seeds` mode: independent seeds (a sweep) are placed on different devices; nothing is
+  communicated.
+
+A single device is the mesh of size 1. Several hosts: call `initialize_distributed()` first
+(every process runs the same command), then the mesh spans every host's devices.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Callable
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from cnap_jax.config import ConfigError
+from cnap_jax.train import Metrics, Trainer, TrainState
+
+DEVICE_AXIS = "devices"
+MODES = ("data", "seeds")
+
+
+def initialize_distributed() -> bool:
+    """Joins a multi-host run described by the standard environment variables.
+
+    `JAX_COORDINATOR_ADDRESS` (host:port of process 0), `JAX_NUM_PROCESSES` and
+    `JAX_PROCESS_ID`; cluster launchers that jax detects by itself (SLURM, for instance)
+    need only `JAX_COORDINATOR_ADDRESS` unset and `CNAP_DISTRIBUTED=1`. Returns whether a
+    distributed run was initialized.
+    """
+    address = os.environ.get("JAX_COORDINATOR_ADDRESS")
+    if address:
+        jax.distributed.initialize(
+            coordinator_address=address,
+            num_processes=int(os.environ["JAX_NUM_PROCESSES"]),
+            process_id=int(os.environ["JAX_PROCESS_ID"]),
+        )
+        return True
+    if os.environ.get("CNAP_DISTRIBUTED") == "1":
+        jax.distributed.initialize()
+        return True
+    return False
+
+
+def make_mesh(num_devices: int = 0) -> Mesh:
+    """A one-axis mesh over the first `num_devices` devices (0: all of them)."""
+    devices = jax.devices()
+    if num_devices < 0 or num_devices > len(devices):
+        raise ConfigError(f"devices must lie in [0, {len(devices)}] (0: all); got {num_devices}.")
+    chosen = devices[: num_devices or len(devices)]
+    return Mesh(np.array(chosen), (DEVICE_AXIS,))
+
+
+def check_divisible(trainer: Trainer, mesh: Mesh, mode: str) -> None:
+    """Stops with one sentence when the work does not split evenly over the mesh."""
+    if mode not in MODES:
+        raise ConfigError(f"parallel mode must be one of {', '.join(MODES)}; got {mode!r}.")
+    size = mesh.devices.size
+    config = trainer.config
+    if mode == "data" and config.ppo.num_envs % size:
+        raise ConfigError(f"ppo.num_envs ({config.ppo.num_envs}) must be a multiple of the {size} devices.")
+    if mode == "seeds" and config.num_seeds % size:
+        raise ConfigError(f"num_seeds ({config.num_seeds}) must be a multiple of the {size} devices.")
+
+
+def state_shardings(states: Any, mesh: Mesh, mode: str) -> Any:
+    """Shardings for seed-stacked train states `[S, ...]` (shapes or arrays)."""
+    if mode == "seeds":
+        return jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec(DEVICE_AXIS)), states)
+    replicated = NamedSharding(mesh, PartitionSpec())
+    per_env = NamedSharding(mesh, PartitionSpec(None, DEVICE_AXIS))
+    shardings = jax.tree.map(lambda _: replicated, states)
+    return shardings.replace(
+        env_state=jax.tree.map(lambda _: per_env, states.env_state),
+        reward_scaler=shardings.reward_scaler.replace(discounted_return=per_env),
+    )
+
+
+def parallel_functions(
+    trainer: Trainer, keys: jax.Array, mesh: Mesh, mode: str, num_updates: int
+) -> tuple[Callable[[jax.Array], TrainState], Callable[[TrainState], tuple[TrainState, Metrics]]]:
+    """Jitted `init(keys [S])` and `run(states)` (num_updates iterations) laid out on `mesh`.
+
+    Metrics come back replicated in `data` mode and split by seed in `seeds` mode.
+    """
+    check_divisible(trainer, mesh, mode)
+    init = jax.vmap(trainer.init)
+    states = jax.eval_shape(init, keys)
+    shardings = state_shardings(states, mesh, mode)
+    seed_sharding = NamedSharding(mesh, PartitionSpec(DEVICE_AXIS) if mode == "seeds" else PartitionSpec())
+    metrics = jax.eval_shape(jax.vmap(lambda s: trainer.run(s, num_updates)), states)[1]
+    metric_shardings = jax.tree.map(lambda _: seed_sharding, metrics)
+    parallel_init = jax.jit(init, in_shardings=seed_sharding, out_shardings=shardings)
+    parallel_run = jax.jit(
+        jax.vmap(lambda s: trainer.run(s, num_updates)),
+        in_shardings=(shardings,),
+        out_shardings=(shardings, metric_shardings),
+        donate_argnums=0,
+    )
+    return parallel_init, parallel_run
