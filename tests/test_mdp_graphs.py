@@ -1,0 +1,147 @@
+"""Random MDP graphs and exact value iteration, checked against NumPy and by hand."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cnap_jax.mdp_graphs import (
+    GRAPH_TYPES,
+    dense_transitions,
+    generate_mdp,
+    graph_from_dense,
+    max_edges,
+)
+from cnap_jax.value_iteration import bellman_backup, greedy_policy, value_iteration
+
+# Jitted, as eager execution compiles every op on its own.
+generate = jax.jit(generate_mdp, static_argnums=(1, 2, 3))
+run_value_iteration = jax.jit(value_iteration, static_argnums=1)
+
+
+def numpy_transitions(graph):
+    """[S, A, S] p(s' | s, a) rebuilt from the graph's edge list in NumPy."""
+    table = np.zeros((graph.num_states, graph.num_actions, graph.num_states))
+    mask = np.asarray(graph.edge_mask)
+    np.add.at(
+        table,
+        (np.asarray(graph.receivers)[mask], np.asarray(graph.edge_actions)[mask], np.asarray(graph.senders)[mask]),
+        np.asarray(graph.edges)[mask],
+    )
+    return table
+
+
+def numpy_value_iteration(transitions, rewards, action_mask, discount, num_steps):
+    """Brute-force value iteration with explicit loops over states, actions and successors."""
+    num_states, num_actions = rewards.shape
+    values = [np.zeros(num_states)]
+    for _ in range(num_steps):
+        previous = values[-1]
+        new = np.zeros(num_states)
+        for s in range(num_states):
+            q = [
+                rewards[s, a] + discount * sum(transitions[s, a, t] * previous[t] for t in range(num_states))
+                for a in range(num_actions)
+                if action_mask[s, a]
+            ]
+            new[s] = max(q) if q else 0.0
+        values.append(new)
+    return np.stack(values)
+
+
+@pytest.mark.parametrize("graph_type", GRAPH_TYPES)
+def test_generated_mdps_and_their_value_iteration(graph_type):
+    max_states, max_actions = 12, 4
+    graph = generate(jax.random.key(0), graph_type, max_states, max_actions, num_states=9, num_actions=3)
+    num_edges = max_edges(graph_type, max_states, max_actions)
+    assert graph.nodes.shape == (max_states, max_actions)
+    for field in (graph.edges, graph.senders, graph.receivers, graph.edge_actions, graph.edge_mask):
+        assert field.shape == (num_edges,)
+    assert graph.senders.dtype == jnp.int32 and graph.edge_mask.dtype == jnp.bool_
+
+    real_actions = 2 if graph_type == "binary" else 3
+    expected_actions = (np.arange(max_states)[:, None] < 9) & (np.arange(max_actions)[None, :] < real_actions)
+    np.testing.assert_array_equal(graph.node_mask, np.arange(max_states) < 9)
+    np.testing.assert_array_equal(graph.action_mask, expected_actions)
+
+    transitions = numpy_transitions(graph)
+    # Every real (s, a) is a distribution over real states; padding has no mass.
+    np.testing.assert_allclose(transitions.sum(-1), expected_actions.astype(float), atol=1e-6)
+    assert np.all(transitions[:, :, 9:] == 0)
+    np.testing.assert_allclose(dense_transitions(graph), transitions, atol=1e-7)
+    # Padding edges carry no probability, and every real edge a positive one.
+    assert np.all(np.asarray(graph.edges)[~np.asarray(graph.edge_mask)] == 0)
+    assert np.all(np.asarray(graph.edges)[np.asarray(graph.edge_mask)] > 0)
+
+    rewards = np.asarray(graph.nodes)
+    assert np.all((rewards >= 0) & (rewards <= 1))
+    assert np.all(rewards[~expected_actions] == 0)
+
+    # Exact value iteration and its greedy policy agree with brute force in NumPy.
+    values, steps_run = run_value_iteration(graph, 12)
+    expected = numpy_value_iteration(transitions, rewards, expected_actions, 0.9, 12)
+    assert values.shape == (13, max_states) and int(steps_run) == 12
+    np.testing.assert_allclose(values, expected, rtol=1e-5, atol=1e-5)
+    q = np.where(expected_actions, rewards + 0.9 * transitions @ expected[-1], -np.inf)
+    policy = jax.jit(greedy_policy)(graph, values[-1])
+    np.testing.assert_array_equal(np.asarray(policy)[:9], q.argmax(-1)[:9])
+
+
+def test_binary_moves_left_and_right_deterministically():
+    graph = generate(jax.random.key(1), "binary", 5, 2)
+    transitions = numpy_transitions(graph)
+    left = [0, 0, 1, 2, 3]
+    right = [1, 2, 3, 4, 4]
+    np.testing.assert_allclose(transitions[:, 0], np.eye(5)[left])
+    np.testing.assert_allclose(transitions[:, 1], np.eye(5)[right])
+
+
+def test_erdos_renyi_density_and_batching():
+    keys = jax.random.split(jax.random.key(2), 8)
+    graphs = jax.jit(jax.vmap(lambda key: generate_mdp(key, "erdos_renyi", 20, 4, edge_probability=0.3)))(keys)
+    assert graphs.nodes.shape == (8, 20, 4)
+    successors_per_action = np.asarray(graphs.edge_mask).sum() / (8 * 20 * 4)
+    # p * S random successors plus one guaranteed one, minus the chance they coincide.
+    assert 0.3 * 20 < successors_per_action < 0.3 * 20 + 1
+    first = generate(keys[0], "erdos_renyi", 20, 4, edge_probability=0.3)
+    np.testing.assert_array_equal(first.senders, graphs.senders[0])
+    np.testing.assert_allclose(first.edges, graphs.edges[0], rtol=1e-6)
+
+
+def test_graph_from_dense_rejects_too_few_edge_slots():
+    transitions = jnp.array([[[0.5, 0.5]], [[1.0, 0.0]]])
+    with pytest.raises(ValueError, match="max_edges=2"):
+        graph_from_dense(transitions, jnp.zeros((2, 1)), 0.9, max_edges=2)
+
+
+def test_chain_by_hand():
+    # 0 -> 1 -> 2, and 2 loops on itself with reward 1; gamma = 1/2.
+    transitions = jnp.array([[[0.0, 1.0, 0.0]], [[0.0, 0.0, 1.0]], [[0.0, 0.0, 1.0]]])
+    rewards = jnp.array([[0.0], [0.0], [1.0]])
+    graph = graph_from_dense(transitions, rewards, 0.5, max_edges=4)
+    values, _ = run_value_iteration(graph, 3)
+    np.testing.assert_allclose(values, [[0, 0, 0], [0, 0, 1], [0, 0.5, 1.5], [0.25, 0.75, 1.75]])
+    converged, steps_run = run_value_iteration(graph, 100, 1e-6)
+    np.testing.assert_allclose(converged[-1], [0.5, 1.0, 2.0], atol=1e-5)
+    assert 15 < int(steps_run) < 30
+
+
+def test_two_state_loop_by_hand():
+    # Action 0 stays, action 1 switches; staying in state 1 pays 2, switching from 0 pays 1.
+    stay_or_switch = jnp.array([[[1.0, 0.0], [0.0, 1.0]], [[0.0, 1.0], [1.0, 0.0]]])
+    rewards = jnp.array([[0.0, 1.0], [2.0, 0.0]])
+    graph = graph_from_dense(stay_or_switch, rewards, 0.9, max_edges=5)
+    values, _ = run_value_iteration(graph, 2)
+    np.testing.assert_allclose(values, [[0, 0], [1, 2], [2.8, 3.8]], rtol=1e-6)
+    np.testing.assert_allclose(bellman_backup(graph, jnp.array([19.0, 20.0])), [19.0, 20.0], rtol=1e-6)
+    np.testing.assert_array_equal(greedy_policy(graph, jnp.array([19.0, 20.0])), [1, 0])
+    assert graph.edge_mask.tolist() == [True] * 4 + [False]
+
+
+def test_tolerance_freezes_converged_values():
+    graph = generate(jax.random.key(4), "erdos_renyi", 10, 3)
+    values, steps_run = run_value_iteration(graph, 200, 1e-3)
+    steps_run = int(steps_run)
+    assert 40 < steps_run < 200
+    np.testing.assert_array_equal(values[steps_run:], np.broadcast_to(values[steps_run], values[steps_run:].shape))
+    assert np.max(np.abs(values[steps_run] - values[steps_run - 1])) <= 1e-3

@@ -1,0 +1,102 @@
+"""Executor pretraining: configuration, a short run, saved and shipped executors."""
+
+import contextlib
+import dataclasses
+import io
+
+import jax
+import numpy as np
+import pytest
+import tyro
+
+from cnap_jax.config import ConfigError
+from cnap_jax.executor import SHIPPED_EXECUTORS, load_executor, restore_executor
+from cnap_jax.pretrain import PretrainConfig, evaluate, held_out_graphs, main, summarize
+from cnap_jax.value_iteration import value_iteration
+
+TINY = dict(
+    num_states=8,
+    num_actions=3,
+    vi_steps=15,
+    hidden=16,
+    train_steps=200,
+    graphs_per_batch=8,
+    samples_per_graph=8,
+    updates_per_call=50,
+    eval_graphs=8,
+)
+
+
+@pytest.mark.parametrize(
+    "overrides, field",
+    [
+        ({"hidden": 0}, "hidden"),
+        ({"num_states": 1}, "num_states"),
+        ({"discount": 1.0}, "discount"),
+        ({"edge_probability": 0.0}, "edge_probability"),
+        ({"graph": "binary", "num_actions": 3}, "num_actions"),
+        ({"input_noise": -1.0}, "input_noise"),
+        ({"train_steps": 150, "updates_per_call": 100}, "train_steps"),
+    ],
+)
+def test_invalid_config_names_the_field(overrides, field):
+    with pytest.raises(ConfigError, match=rf"^{field} "):
+        PretrainConfig(**overrides)
+
+
+def test_cli_parses_graph_and_defaults_actions():
+    config = tyro.cli(PretrainConfig, args=["--graph", "binary", "--train-steps", "200", "--updates-per-call", "100"])
+    assert config.graph == "binary" and config.actions == 2 and config.train_steps == 200
+    assert tyro.cli(PretrainConfig, args=[]).actions == 8
+
+
+@pytest.fixture(scope="module")
+def pretrained(tmp_path_factory):
+    """A tiny executor written by the command's main(), with what it printed."""
+    root = tmp_path_factory.mktemp("executors")
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        manifest = main(PretrainConfig(**TINY, out=root / "erdos_renyi"))
+    return root, manifest, printed.getvalue()
+
+
+def test_short_pretraining_lowers_the_loss_and_beats_a_constant(pretrained):
+    root, manifest, printed = pretrained
+    losses = manifest["train_losses"]
+    assert len(losses) == TINY["train_steps"] // TINY["updates_per_call"]
+    assert losses[-1] < losses[0] / 10
+    assert "pretraining wall time:" in printed
+
+    params, _ = restore_executor("erdos_renyi", root)
+    config = PretrainConfig(**TINY)
+    graphs = held_out_graphs(config)
+    metrics = evaluate(params, graphs, config.vi_steps)
+    exact, _ = jax.jit(jax.vmap(lambda graph: value_iteration(graph, config.vi_steps)))(graphs)
+    constant_mse = np.var(np.asarray(exact[:, 1:]))  # the best constant: the mean value
+    assert np.mean(metrics["teacher_forced"]["mse"]) < constant_mse / 10
+    assert metrics["teacher_forced"]["accuracy"][-1] > 0.8
+
+
+def test_main_writes_an_executor_that_reproduces_its_metrics(pretrained):
+    root, manifest, _ = pretrained
+    for key in ("graph_type", "num_states", "num_actions", "hidden", "train_steps", "jax_version", "held_out"):
+        assert key in manifest
+    processor, loaded_manifest = load_executor("erdos_renyi", root=root)
+    assert loaded_manifest == manifest and "layer_norm" in processor["params"]
+    assert_reproduces_manifest_metrics("erdos_renyi", root)
+
+
+def assert_reproduces_manifest_metrics(name, root=None):
+    params, manifest = restore_executor(name, root)
+    fields = {field.name for field in dataclasses.fields(PretrainConfig)}
+    config = PretrainConfig(**{key: value for key, value in manifest["config"].items() if key in fields and key != "out"})
+    metrics = summarize(evaluate(params, held_out_graphs(config), config.vi_steps, config.vi_tolerance))
+    for mode, expected in manifest["held_out"]["metrics"].items():
+        for metric, value in expected.items():
+            # Exact on the machine that wrote it; other machines round differently.
+            np.testing.assert_allclose(metrics[mode][metric], value, rtol=0.05, atol=2e-3, err_msg=f"{mode} {metric}")
+
+
+@pytest.mark.parametrize("name", SHIPPED_EXECUTORS)
+def test_shipped_executor_reproduces_its_manifest_metrics(name):
+    assert_reproduces_manifest_metrics(name)
