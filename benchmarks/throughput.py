@@ -50,6 +50,8 @@ class Args:
     """cnap_jax agent: ppo (the baseline) or cnap."""
     sampler: str = "manual_gaussian"
     """CNAP neighbour sampler."""
+    executor: str = "erdos_renyi"
+    """CNAP executor name or directory (timing does not depend on its weights)."""
     neighbours: int = 10
     """CNAP: K."""
     gnn_steps: int = 1
@@ -111,7 +113,7 @@ def cnap_jax_steps_per_second(args: Args) -> float:
         num_minibatches=args.num_minibatches,
     )
     agent = AgentConfig(
-        kind=args.agent, num_bins=11, hidden_size=64, embedding_size=64, sampler=args.sampler,
+        kind=args.agent, num_bins=11, hidden_size=64, embedding_size=64, sampler=args.sampler, executor=args.executor,
         num_neighbours=args.neighbours, gnn_steps=args.gnn_steps,
     )
     config = TrainConfig(env=args.env, agent=agent, ppo=ppo)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 AGENTS = ("ppo", "cnap")
 EXECUTORS = ("erdos_renyi", "binary")
@@ -96,7 +97,7 @@ class AgentConfig:
     embedding_size: int = 64
     """k, size of the state embedding."""
     executor: str = "erdos_renyi"
-    """CNAP: pre-trained executor, 'erdos_renyi' (CNAP-R) or 'binary' (CNAP-B)."""
+    """CNAP: pre-trained executor, 'erdos_renyi' (CNAP-R), 'binary' (CNAP-B), or the directory of one."""
     sampler: str = "manual_gaussian"
     """CNAP: neighbour sampler (expand_all, manual_gaussian, learned_gaussian, reuse_policy, learned_sampling, uniform)."""
     num_neighbours: int = 10
@@ -156,7 +157,11 @@ def validate(config: TrainConfig) -> None:
         (config.env in ENVS, f"env must be one of {', '.join(ENVS)}; got {config.env!r}."),
         (config.agent.kind in AGENTS, f"agent.kind must be one of {', '.join(AGENTS)}; got {config.agent.kind!r}."),
         (config.agent.num_bins >= 2, f"agent.num_bins must be at least 2; got {config.agent.num_bins}."),
-        (config.agent.executor in EXECUTORS, f"agent.executor must be one of {', '.join(EXECUTORS)}; got {config.agent.executor!r}."),
+        (
+            config.agent.executor in EXECUTORS or Path(config.agent.executor).is_dir(),
+            f"agent.executor must be one of {', '.join(EXECUTORS)} or the directory of a pretrained executor; "
+            f"got {config.agent.executor!r}.",
+        ),
         (config.agent.sampler in SAMPLERS, f"agent.sampler must be one of {', '.join(SAMPLERS)}; got {config.agent.sampler!r}."),
         (config.agent.num_neighbours >= 1, f"agent.num_neighbours must be positive; got {config.agent.num_neighbours}."),
         (1 <= config.agent.gnn_steps <= 3, f"agent.gnn_steps must be 1, 2 or 3; got {config.agent.gnn_steps}."),

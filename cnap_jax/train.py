@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from pathlib import Path
 from typing import Any
 
 import flax.struct
@@ -22,12 +23,15 @@ import jax.numpy as jnp
 import optax
 
 from cnap_jax import distributions
-from cnap_jax.config import ConfigError, NormalizationConfig, TrainConfig, validate
+from cnap_jax.cnap import CNAPAgent, CNAPNetwork, TreeSpec
+from cnap_jax.config import EXECUTORS, ConfigError, NormalizationConfig, TrainConfig, validate
 from cnap_jax.discretization import bins_to_actions
 from cnap_jax.envs import EnvState, VectorEnv, make_env
+from cnap_jax.executor import load_executor
 from cnap_jax.losses import compute_gae, ppo_loss
 from cnap_jax.networks import Agent, BaselineAgent, Params
 from cnap_jax.normalization import RewardScaler, RunningMeanStd
+from cnap_jax.transition_pretraining import pretrain_transition
 
 Metrics = dict[str, jax.Array]
 
@@ -114,15 +118,48 @@ class OptimizationState:
 
 
 def make_agent(config: TrainConfig, action_dim: int) -> Agent:
-    """The agent named by `config.agent.kind`."""
+    """The agent named by `config.agent.kind`; CNAP loads its pre-trained executor here."""
     agent = config.agent
-    if agent.kind != "ppo":
-        raise ConfigError(f"agent.kind {agent.kind!r} is not implemented yet.")
-    return BaselineAgent(
+    if agent.kind == "ppo":
+        return BaselineAgent(
+            action_dim=action_dim,
+            num_bins=agent.num_bins,
+            hidden_size=agent.hidden_size,
+            embedding_size=agent.embedding_size,
+        )
+    width = agent.tree_width(action_dim)
+    if agent.sampler == "expand_all" and width > agent.expand_all_limit:
+        raise ConfigError(
+            f"agent.sampler expand_all would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
+            f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose a sampler or raise the limit."
+        )
+    if agent.executor in EXECUTORS:
+        processor_params, manifest = load_executor(agent.executor)
+    else:
+        executor_dir = Path(agent.executor).absolute()
+        processor_params, manifest = load_executor(executor_dir.name, executor_dir.parent)
+    tree = TreeSpec(
         action_dim=action_dim,
         num_bins=agent.num_bins,
+        num_neighbours=width,
+        depth=agent.gnn_steps,
+        sampler=agent.sampler,
+        gumbel_temperature=agent.gumbel_temperature,
+        gamma=config.ppo.gamma,
+    )
+    network = CNAPNetwork(
+        tree=tree,
         hidden_size=agent.hidden_size,
         embedding_size=agent.embedding_size,
+        transition_hidden_size=agent.transition_hidden_size,
+        executor_hidden_size=manifest["hidden"],
+    )
+    return CNAPAgent(
+        network=network,
+        processor_params=processor_params,
+        transition_coef=agent.transition_coef,
+        transition_hinge=agent.transition_hinge,
+        transition_sigma=agent.transition_sigma,
     )
 
 
@@ -338,12 +375,18 @@ class Trainer:
     env: VectorEnv
     agent: Agent
     optimizer: optax.GradientTransformation
+    pretrain_env: VectorEnv | None = None
+    """`agent.pretrain_episodes` envs for CNAP's transition pre-training, if it is on."""
 
     def init(self, key: jax.Array) -> TrainState:
-        params_key, env_key, run_key = jax.random.split(key, 3)
+        params_key, env_key, run_key, pretrain_key = jax.random.split(key, 4)
         params = self.agent.init(params_key, self.env.observation_size)
         env_state = self.env.reset(env_key)
         obs_stats = RunningMeanStd.create((self.env.observation_size,))
+        if self.pretrain_env is not None:
+            params, obs_stats = pretrain_transition(
+                self.agent, params, pretrain_key, env=self.pretrain_env, config=self.config
+            )
         if self.config.normalization.observations:
             obs_stats = obs_stats.update(env_state.obs)
         return TrainState(
@@ -372,7 +415,10 @@ def make_train(config: TrainConfig) -> Trainer:
     validate(config)
     env = make_env(config.env, config.ppo.num_envs, config.episode_length)
     agent = make_agent(config, env.action_spec.dim)
-    return Trainer(config=config, env=env, agent=agent, optimizer=make_optimizer(config))
+    pretrain_env = None
+    if config.agent.kind == "cnap" and config.agent.pretrain_episodes > 0:
+        pretrain_env = make_env(config.env, config.agent.pretrain_episodes, config.episode_length)
+    return Trainer(config=config, env=env, agent=agent, optimizer=make_optimizer(config), pretrain_env=pretrain_env)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,280 @@
+"""The CNAP agent: encoder, transition model, sampled planning tree, frozen executor, heads.
+
+For one observation (unbatched; the PPO loop vmaps):
+
+1. z = Encoder(obs) `[k]`.
+2. The planning tree: from the root z, every node of depth < d expands K actions chosen by
+   the sampler, `[K, D, N]` one-hots, and its children are `z + T(z, a)` (the transition
+   model). Level l holds K^l nodes, so the tree costs K + ... + K^d transition calls.
+3. The executor: learned projections map every node's z to a latent `[H]` and every edge's
+   [action one-hots, gamma] to `[H]`; the frozen pre-trained processor then runs d
+   synchronous rounds over the tree, each parent taking the max over its K children's
+   messages (the dense fixed-branching path); a learned projection maps the root's latent
+   to X_s `[k]`.
+4. Linear policy (D x N logits) and value heads read [z, X_s].
+
+The transition model is trained with the PPO loss's gradients and a TransE contrastive loss
+on the rollout's (s, a, s') (`auxiliary_loss`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import chex
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from cnap_jax import samplers
+from cnap_jax.executor import Processor, tree_step
+from cnap_jax.networks import AgentOutput, Encoder, Params, PolicyValueHeads
+
+
+@dataclasses.dataclass(frozen=True)
+class TreeSpec:
+    """Static shape of the planning tree and how it is sampled."""
+
+    action_dim: int
+    """D, action dimensions."""
+    num_bins: int
+    """N, bins per dimension."""
+    num_neighbours: int
+    """K, children per node (N^D for expand_all)."""
+    depth: int
+    """d, tree depth, which is also the number of processor rounds."""
+    sampler: str
+    """Name in `samplers.SAMPLERS`."""
+    gumbel_temperature: float
+    """Softmax temperature of the Gumbel samplers."""
+    gamma: float
+    """Discount written on every edge, as in the executor's pretraining."""
+
+
+class Transition(nn.Module):
+    """T: the change of embedding `[..., k]` from `[..., k + D*N]` = [z, action one-hots].
+
+    A 3-layer MLP with LayerNorm before the last layer, as in XLVIN; the next embedding is
+    `z + T([z, a])`.
+    """
+
+    hidden_size: int
+    embedding_size: int
+
+    @nn.compact
+    def __call__(self, inputs: jax.Array) -> jax.Array:
+        x = nn.relu(nn.Dense(self.hidden_size)(inputs))
+        x = nn.relu(nn.Dense(self.hidden_size)(x))
+        return nn.Dense(self.embedding_size)(nn.LayerNorm()(x))
+
+
+class CNAPNetwork(nn.Module):
+    """All trainable parts of CNAP; the processor's parameters come in frozen."""
+
+    tree: TreeSpec
+    hidden_size: int
+    embedding_size: int
+    transition_hidden_size: int
+    executor_hidden_size: int
+
+    def setup(self):
+        tree = self.tree
+        self.encoder = Encoder(self.hidden_size, self.embedding_size)
+        self.transition = Transition(self.transition_hidden_size, self.embedding_size)
+        self.heads = PolicyValueHeads(tree.action_dim, tree.num_bins)
+        self.node_projection = nn.Dense(self.executor_hidden_size)
+        self.edge_projection = nn.Dense(self.executor_hidden_size)
+        self.output_projection = nn.Dense(self.embedding_size)
+        if tree.sampler == "learned_gaussian":
+            self.sampler_mean = nn.Dense(tree.action_dim)
+            self.sampler_std = nn.Dense(tree.action_dim)
+        if tree.sampler == "learned_sampling":
+            self.sampler_logits = nn.Dense(tree.action_dim * tree.num_bins)
+
+    def next_embedding(self, z: jax.Array, one_hots: jax.Array) -> jax.Array:
+        """z' = z + T(z, a) for embeddings `[..., k]` and actions `[..., D, N]`."""
+        flat_actions = one_hots.reshape(one_hots.shape[:-2] + (-1,))
+        z = jnp.broadcast_to(z, flat_actions.shape[:-1] + z.shape[-1:])
+        return z + self.transition(jnp.concatenate([z, flat_actions], axis=-1))
+
+    def sampler_inputs(self, z: jax.Array) -> dict[str, jax.Array]:
+        """The distribution parameters the sampler reads at nodes with embeddings `[P, k]`."""
+        tree = self.tree
+        bins = tree.num_bins
+        num_nodes = z.shape[0]
+        temperature = jnp.full((num_nodes,), tree.gumbel_temperature)
+        if tree.sampler == "learned_gaussian":
+            # Centred on the middle bin with a spread of N/4 at initialization, as Manual-Gaussian.
+            mean = (bins - 1) / 2 * (1.0 + jnp.tanh(self.sampler_mean(z)))
+            std = bins / 4 * jax.nn.softplus(self.sampler_std(z) + 0.5413) + 1e-3
+            return {"mean": mean, "std": std}
+        if tree.sampler == "learned_sampling":
+            logits = self.sampler_logits(z).reshape(num_nodes, tree.action_dim, bins)
+            return {"logits": logits, "temperature": temperature}
+        if tree.sampler == "reuse_policy":
+            # The policy head with the executor's output zeroed, as the paper does.
+            logits, _ = self.heads(jnp.concatenate([z, jnp.zeros_like(z)], axis=-1))
+            return {"logits": logits, "temperature": temperature}
+        return {}
+
+    def expand(self, parents: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The children `[P, K, k]` of nodes `[P, k]` and their actions' one-hots `[P, K, D, N]`."""
+        tree = self.tree
+        sampler = functools.partial(
+            samplers.SAMPLERS[tree.sampler],
+            num_neighbours=tree.num_neighbours,
+            action_dim=tree.action_dim,
+            num_bins=tree.num_bins,
+        )
+        node_keys = jax.random.split(key, parents.shape[0])
+        one_hots = jax.vmap(sampler)(node_keys, self.sampler_inputs(parents))
+        children = self.next_embedding(parents[:, None, :], one_hots)
+        return children, one_hots
+
+    def grow_tree(self, obs: jax.Array, key: jax.Array) -> "PlanningTree":
+        """Encodes obs and grows its planning tree, projected to the executor's width."""
+        tree = self.tree
+        K, H = tree.num_neighbours, self.executor_hidden_size
+        z = self.encoder(obs)
+        levels = [z[None]]  # level l: [K^l, k]
+        level_one_hots = []  # level l >= 1: [K^l, D, N], the action that led to each node
+        for level_key in jax.random.split(key, tree.depth):
+            children, one_hots = self.expand(levels[-1], level_key)
+            levels.append(children.reshape(-1, self.embedding_size))
+            level_one_hots.append(one_hots.reshape((-1,) + one_hots.shape[2:]))
+        edge_latents = []
+        for one_hots in level_one_hots:
+            gamma = jnp.full((one_hots.shape[0], 1), tree.gamma)
+            edge_inputs = jnp.concatenate([one_hots.reshape(one_hots.shape[0], -1), gamma], axis=-1)
+            edge_latents.append(self.edge_projection(edge_inputs).reshape(-1, K, H))
+
+        root_actions = jnp.argmax(level_one_hots[0], axis=-1)  # [K, D]
+        same_action = jnp.all(root_actions[:, None] == root_actions[None], axis=-1)
+        diagnostics = {
+            # The fraction of the root's K expansions that are distinct action vectors.
+            "sampler_distinct_fraction": (1.0 / same_action.sum(axis=1)).sum() / K,
+            "tree_child_distance": jnp.linalg.norm(levels[1] - z, axis=-1).mean(),
+        }
+        return PlanningTree(
+            embedding=z,
+            node_embeddings=levels,
+            node_actions=level_one_hots,
+            node_latents=[self.node_projection(nodes) for nodes in levels],
+            edge_latents=edge_latents,
+            diagnostics=diagnostics,
+        )
+
+    def read_out(self, z: jax.Array, root_latent: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Policy logits `[D, N]` and value `[]` from z `[k]` and the executed root latent `[H]`."""
+        return self.heads(jnp.concatenate([z, self.output_projection(root_latent)]))
+
+    def __call__(self, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Initializes every parameter (the executor's rounds are left out: they are frozen)."""
+        planning_tree = self.grow_tree(obs, key)
+        return self.read_out(planning_tree.embedding, planning_tree.node_latents[0][0])
+
+    def transition_energies(self, obs: jax.Array, one_hots: jax.Array, next_obs: jax.Array, negative_obs: jax.Array):
+        """Squared distances `[]`: predicted vs true next embedding, and negative vs true."""
+        z, next_z, negative_z = self.encoder(obs), self.encoder(next_obs), self.encoder(negative_obs)
+        predicted = self.next_embedding(z, one_hots)
+        return jnp.sum((predicted - next_z) ** 2), jnp.sum((negative_z - next_z) ** 2)
+
+
+@flax.struct.dataclass
+class PlanningTree:
+    """A grown planning tree, ready for the executor.
+
+    Node j of level l + 1 is child j % K of node j // K of level l.
+
+    Attributes:
+      embedding: `[k]` the root's embedding z.
+      node_embeddings: per level l = 0..d, `[K^l, k]` embeddings (the transition model's
+        predictions below the root).
+      node_actions: per level l = 1..d, `[K^l, D, N]` one-hots of the action that led to
+        each node from its parent.
+      node_latents: per level l = 0..d, `[K^l, H]` projected node embeddings.
+      edge_latents: per level l = 0..d-1, `[K^l, K, H]` projected edges from each node of
+        level l to its K children.
+      diagnostics: sampler and tree statistics, scalars.
+    """
+
+    embedding: jax.Array
+    node_embeddings: list[jax.Array]
+    node_actions: list[jax.Array]
+    node_latents: list[jax.Array]
+    edge_latents: list[jax.Array]
+    diagnostics: dict[str, jax.Array]
+
+
+def execute_tree(processor_params: Any, node_latents: list[jax.Array], edge_latents: list[jax.Array]) -> jax.Array:
+    """d synchronous processor rounds over a tree; returns the root's latent `[H]`.
+
+    Each round, every node of level l < d takes the max over its K children's messages
+    (`executor.tree_step`, the dense path); the leaves receive no message, so their update
+    aggregates 0, exactly as a padded graph's node without incoming edges.
+    """
+    depth = len(edge_latents)
+    hidden = node_latents[0].shape[-1]
+    num_children = edge_latents[0].shape[1]
+    for _ in range(depth):
+        parents = [
+            tree_step(processor_params, node_latents[l], node_latents[l + 1].reshape(-1, num_children, hidden), edge_latents[l])
+            for l in range(depth)
+        ]
+        leaves = Processor(hidden=hidden).apply(
+            processor_params, node_latents[-1], jnp.zeros_like(node_latents[-1]), method="_update"
+        )
+        node_latents = parents + [leaves]
+    chex.assert_shape(node_latents[0], (1, hidden))
+    return node_latents[0][0]
+
+
+@dataclasses.dataclass(frozen=True)
+class CNAPAgent:
+    """CNAP behind the agent interface (`cnap_jax.networks.Agent`).
+
+    Attributes:
+      network: the trainable network.
+      processor_params: the frozen pre-trained processor's `{"params": ...}`; not part of
+        the trained parameters, so no update can change it.
+      transition_coef: weight of the TransE loss.
+      transition_hinge: hinge of the negative term.
+      transition_sigma: energies are squared distances divided by 2 sigma^2.
+    """
+
+    network: CNAPNetwork
+    processor_params: Any
+    transition_coef: float
+    transition_hinge: float
+    transition_sigma: float
+
+    def init(self, key: jax.Array, observation_size: int) -> Params:
+        params_key, tree_key = jax.random.split(key)
+        return self.network.init(params_key, jnp.zeros((observation_size,), jnp.float32), tree_key)
+
+    def apply(self, params: Params, obs: jax.Array, key: jax.Array) -> AgentOutput:
+        planning_tree = self.network.apply(params, obs, key, method=CNAPNetwork.grow_tree)
+        frozen = jax.lax.stop_gradient(self.processor_params)
+        root_latent = execute_tree(frozen, planning_tree.node_latents, planning_tree.edge_latents)
+        logits, value = self.network.apply(params, planning_tree.embedding, root_latent, method=CNAPNetwork.read_out)
+        return AgentOutput(logits=logits, value=value, aux=planning_tree.diagnostics)
+
+    def auxiliary_loss(
+        self, params: Params, obs: jax.Array, bins: jax.Array, next_obs: jax.Array, key: jax.Array
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """TransE: pull z + T(z, a) onto z(s'), push the embedding of another state away.
+
+        Negatives are the minibatch's own observations, shuffled.
+        """
+        negatives = obs[jax.random.permutation(key, obs.shape[0])]
+        one_hots = jax.nn.one_hot(bins, self.network.tree.num_bins, dtype=jnp.float32)
+        energy = functools.partial(self.network.apply, params, method=CNAPNetwork.transition_energies)
+        positive, negative = jax.vmap(energy)(obs, one_hots, next_obs, negatives)
+        scale = 1.0 / (2.0 * self.transition_sigma**2)
+        positive_loss = (scale * positive).mean()
+        negative_loss = jax.nn.relu(self.transition_hinge - scale * negative).mean()
+        loss = self.transition_coef * (positive_loss + negative_loss)
+        return loss, {"loss/transition_pos": positive_loss, "loss/transition_neg": negative_loss}

@@ -1,0 +1,208 @@
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from cnap_jax import samplers
+from cnap_jax.cnap import CNAPAgent, CNAPNetwork, TreeSpec, execute_tree
+from cnap_jax.config import SAMPLERS, AgentConfig, ConfigError, PPOConfig, TrainConfig
+from cnap_jax.executor import Processor, init_executor, processor_params_of
+from cnap_jax.train import make_train, train_iteration
+
+PROCESSOR = processor_params_of(init_executor(jax.random.PRNGKey(0), 50))
+
+
+def make_agent(sampler="manual_gaussian", action_dim=2, num_bins=5, num_neighbours=3, depth=2):
+    if sampler == "expand_all":
+        num_neighbours = num_bins**action_dim
+    tree = TreeSpec(action_dim, num_bins, num_neighbours, depth, sampler, gumbel_temperature=1.0, gamma=0.99)
+    network = CNAPNetwork(tree=tree, hidden_size=8, embedding_size=6, transition_hidden_size=8, executor_hidden_size=50)
+    return CNAPAgent(network, PROCESSOR, transition_coef=1e-3, transition_hinge=1.0, transition_sigma=0.5)
+
+
+@pytest.mark.parametrize("sampler", SAMPLERS)
+@pytest.mark.parametrize("jit", [False, True])
+def test_every_sampler_gives_finite_outputs(sampler, jit):
+    agent = make_agent(sampler, depth=1 if sampler == "expand_all" else 2)
+    params = agent.init(jax.random.PRNGKey(1), 4)
+    apply = jax.jit(agent.apply) if jit else agent.apply
+    output = apply(params, jnp.linspace(-1, 1, 4), jax.random.PRNGKey(2))
+    assert output.logits.shape == (2, 5)
+    assert output.value.shape == ()
+    assert np.isfinite(output.logits).all() and np.isfinite(output.value)
+    for value in output.aux.values():
+        assert np.isfinite(value)
+
+
+@pytest.mark.parametrize("sampler", ["manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling", "uniform"])
+def test_samplers_give_k_valid_one_hots(sampler):
+    inputs = {
+        "learned_gaussian": {"mean": jnp.array([1.0, 3.0]), "std": jnp.array([0.5, 2.0])},
+        "reuse_policy": {"logits": jnp.zeros((2, 5)), "temperature": 1.0},
+        "learned_sampling": {"logits": jnp.zeros((2, 5)), "temperature": 1.0},
+    }.get(sampler, {})
+    one_hots = samplers.SAMPLERS[sampler](jax.random.PRNGKey(0), inputs, 7, 2, 5)
+    assert one_hots.shape == (7, 2, 5)
+    np.testing.assert_allclose(one_hots.sum(-1), 1.0, atol=1e-6)
+    assert set(np.unique(np.asarray(one_hots))) <= {0.0, 1.0}
+
+
+def test_manual_gaussian_is_centred_and_clipped():
+    one_hots = samplers.manual_gaussian(jax.random.PRNGKey(0), {}, 20000, 1, 11)
+    bins = np.asarray(one_hots.argmax(-1))[:, 0]
+    assert bins.min() == 0 and bins.max() == 10
+    draws = np.clip(np.round(5.5 + 2.75 * np.random.default_rng(0).normal(size=200000)), 0, 10)
+    assert abs(bins.mean() - draws.mean()) < 0.05
+
+
+def test_expand_all_enumerates_every_action_once():
+    one_hots = samplers.expand_all(jax.random.PRNGKey(0), {}, 27, 3, 3)
+    bins = np.asarray(one_hots.argmax(-1))
+    assert bins.shape == (27, 3)
+    assert len({tuple(row) for row in bins}) == 27
+    with pytest.raises(ValueError, match="27"):
+        samplers.expand_all(jax.random.PRNGKey(0), {}, 10, 3, 3)
+
+
+def test_tree_children_hang_under_their_parents():
+    agent = make_agent("uniform", num_neighbours=3, depth=2)
+    params = agent.init(jax.random.PRNGKey(1), 4)
+    tree = agent.network.apply(params, jnp.ones(4), jax.random.PRNGKey(5), method=CNAPNetwork.grow_tree)
+    assert [e.shape for e in tree.node_embeddings] == [(1, 6), (3, 6), (9, 6)]
+    assert [a.shape for a in tree.node_actions] == [(3, 2, 5), (9, 2, 5)]
+    assert [e.shape for e in tree.edge_latents] == [(1, 3, 50), (3, 3, 50)]
+    next_embedding = functools.partial(agent.network.apply, params, method=CNAPNetwork.next_embedding)
+    for level in (0, 1):
+        parents, children = tree.node_embeddings[level], tree.node_embeddings[level + 1]
+        for child in range(children.shape[0]):
+            expected = next_embedding(parents[child // 3], tree.node_actions[level][child])
+            np.testing.assert_allclose(children[child], expected, rtol=1e-5, atol=1e-6)
+
+
+def test_dense_tree_execution_matches_segment_max_graph():
+    """The dense path on a hand-built 2-level tree equals the padded-graph path."""
+    K, H = 2, 50
+    rng = np.random.default_rng(0)
+    node_latents = [jnp.asarray(rng.normal(size=(K**l, H)), jnp.float32) for l in range(3)]
+    edge_latents = [jnp.asarray(rng.normal(size=(K**l, K, H)), jnp.float32) for l in range(2)]
+    dense = execute_tree(PROCESSOR, node_latents, edge_latents)
+
+    # Nodes: root 0, level 1: 1..2, level 2: 3..6; node 1 + j of level 1 has children 3 + 2j, 4 + 2j.
+    nodes = jnp.concatenate(node_latents)
+    senders = jnp.array([1, 2, 3, 4, 5, 6])
+    receivers = jnp.array([0, 0, 1, 1, 2, 2])
+    edges = jnp.concatenate([edge_latents[0].reshape(-1, H), edge_latents[1].reshape(-1, H)])
+    processor = Processor(hidden=H)
+    for _ in range(2):
+        nodes = processor.apply(PROCESSOR, nodes, edges, senders, receivers, jnp.ones(6, bool))
+    np.testing.assert_allclose(dense, nodes[0], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("sampler, names", [("learned_gaussian", ("sampler_mean", "sampler_std")), ("learned_sampling", ("sampler_logits",)), ("reuse_policy", ("heads",))])
+def test_learned_samplers_receive_gradients(sampler, names):
+    agent = make_agent(sampler, depth=1)
+    params = agent.init(jax.random.PRNGKey(1), 4)
+
+    def value(params):
+        return agent.apply(params, jnp.linspace(-1, 1, 4), jax.random.PRNGKey(3)).value
+
+    grads = jax.grad(value)(params)["params"]
+    for name in names:
+        norm = optax.tree.norm(grads[name])
+        assert np.isfinite(norm) and norm > 0, name
+
+
+def toy_transitions(key, count):
+    """Known dynamics: the action's bin moves the observation by 0.2 * (bin - 2)."""
+    obs_key, bin_key = jax.random.split(key)
+    obs = jax.random.normal(obs_key, (count, 4))
+    bins = jax.random.randint(bin_key, (count, 2), 0, 5)
+    next_obs = obs.at[:, :2].add(0.2 * (bins - 2))
+    return obs, bins, next_obs
+
+
+def test_transition_loss_falls_on_known_dynamics():
+    agent = make_agent(depth=1)
+    params = agent.init(jax.random.PRNGKey(1), 4)
+    optimizer = optax.adam(3e-3)
+
+    def loss(params, key):
+        obs, bins, next_obs = toy_transitions(key, 128)
+        _, terms = agent.auxiliary_loss(params, obs, bins, next_obs, key)
+        return terms["loss/transition_pos"] + terms["loss/transition_neg"]
+
+    @jax.jit
+    def step(carry, key):
+        params, opt_state = carry
+        value, grads = jax.value_and_grad(loss)(params, key)
+        updates, opt_state = optimizer.update(grads, opt_state)
+        return (optax.apply_updates(params, updates), opt_state), value
+
+    _, losses = jax.lax.scan(step, (params, optimizer.init(params)), jax.random.split(jax.random.PRNGKey(2), 300))
+    assert float(losses[-20:].mean()) < 0.3 * float(losses[:20].mean())
+
+
+def cnap_config(sampler="manual_gaussian", **agent_changes) -> TrainConfig:
+    agent = AgentConfig(
+        kind="cnap", num_bins=5, hidden_size=8, embedding_size=8, sampler=sampler, num_neighbours=3,
+        transition_hidden_size=8,
+    )
+    return TrainConfig(
+        env="mountaincar",
+        episode_length=6,
+        agent=dataclasses.replace(agent, **agent_changes),
+        ppo=PPOConfig(total_steps=2 * 4 * 8, num_envs=4, unroll_length=8, num_epochs=2, num_minibatches=2),
+    )
+
+
+def test_ppo_ratio_is_one_at_first_minibatch_and_executor_is_frozen():
+    trainer = make_train(cnap_config("learned_sampling", gnn_steps=2))
+    assert "processor" not in trainer.agent.init(jax.random.PRNGKey(0), 2)["params"]
+    frozen_before = jax.tree.map(np.array, trainer.agent.processor_params)
+    state = trainer.init(jax.random.PRNGKey(3))
+    iteration = jax.jit(
+        functools.partial(
+            train_iteration, agent=trainer.agent, env=trainer.env, optimizer=trainer.optimizer, config=trainer.config
+        )
+    )
+    new_state, metrics = iteration(state, None)
+    # The stored per-transition keys replay the very trees that acted.
+    assert float(metrics["loss/first_ratio_max_deviation"]) < 1e-5
+    assert float(metrics["loss/first_ratio_mean"]) == pytest.approx(1.0, abs=1e-6)
+    for before, after in zip(jax.tree.leaves(frozen_before), jax.tree.leaves(trainer.agent.processor_params)):
+        np.testing.assert_array_equal(before, after)
+    changed = jax.tree.map(lambda a, b: not np.allclose(a, b), state.params, new_state.params)
+    assert all(jax.tree.leaves(changed["params"]["transition"]))
+    for name in ("loss/transition_pos", "loss/transition_neg", "train/sampler_distinct_fraction"):
+        assert np.isfinite(metrics[name]), name
+
+
+# Two samplers in the default suite, every sampler with -m slow (each train compiles ~15 s).
+@pytest.mark.parametrize(
+    "sampler",
+    [s if s in ("expand_all", "learned_sampling") else pytest.param(s, marks=pytest.mark.slow) for s in SAMPLERS],
+)
+def test_short_cnap_train_per_sampler(sampler):
+    trainer = make_train(cnap_config(sampler))
+    state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    assert np.isfinite(metrics["loss/total"]).all()
+    assert np.isfinite(metrics["loss/transition_pos"]).all()
+    for leaf in jax.tree.leaves(state.params):
+        assert np.isfinite(leaf).all()
+
+
+def test_transition_pretraining_runs_in_init():
+    trainer = make_train(cnap_config("expand_all", pretrain_episodes=3, pretrain_epochs=2, pretrain_minibatch_size=4))
+    fresh = trainer.agent.init(jax.random.split(jax.random.PRNGKey(0), 4)[0], 2)
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    assert not np.allclose(state.params["params"]["transition"]["Dense_0"]["kernel"], fresh["params"]["transition"]["Dense_0"]["kernel"])
+    assert np.asarray(state.obs_stats.count) > 3 * 6
+
+
+def test_expand_all_over_the_limit_is_refused():
+    with pytest.raises(ConfigError, match="expand_all_limit"):
+        make_train(cnap_config("expand_all", num_bins=11, expand_all_limit=10))
