@@ -18,7 +18,7 @@ import jax
 import tyro
 
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
-from cnap_jax.parallel import make_mesh, parallel_functions
+from cnap_jax.parallel import initialize_distributed, make_mesh, parallel_functions
 from cnap_jax.train import make_train
 
 
@@ -88,4 +88,6 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    arguments = tyro.cli(Args)
+    initialize_distributed()
+    main(arguments)

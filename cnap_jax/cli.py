@@ -1,33 +1,55 @@
-"""`python -m cnap_jax.train`: train with a preset, evaluate, and write a run folder."""
+"""`python -m cnap_jax.train`: train with a preset, checkpoint, evaluate, and write a run folder.
+
+A run folder holds `config.json`, `checkpoints/` (the last few train states, see
+`cnap_jax.checkpointing`), `metrics.csv` and `tensorboard/` (see `cnap_jax.run_logging`),
+and at the end `eval.json`, `learning_curve.png` and `params/` (final parameters and
+observation statistics). `--resume RUN_DIR` continues a run from its newest good checkpoint.
+"""
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
+import math
+import os
 import sys
 import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 import tqdm
 import tyro
 
+from cnap_jax.checkpointing import (
+    CHECKPOINT_DIR,
+    Checkpoint,
+    CheckpointError,
+    CheckpointSettings,
+    RunCheckpointer,
+    config_to_json,
+    restore_latest,
+    set_aside,
+)
 from cnap_jax.config import ConfigError, TrainConfig, preset, validate
 from cnap_jax.envs import make_env
-from cnap_jax.evaluation import evaluate
-from cnap_jax.plotting import plot_learning_curves
-from cnap_jax.train import Trainer, make_train
+from cnap_jax.evaluation import evaluate_seeds, format_summary, summarize
+from cnap_jax.plotting import paper_label, plot_learning_curves
+from cnap_jax.run_logging import RunLogger, read_metrics
+from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
+from cnap_jax.train import TrainState, Trainer
+
+DEFAULT_KEEP_CHECKPOINTS = 3
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainArgs:
     """Train a CNAP or PPO Baseline agent, evaluate it and save the run."""
 
-    env: str
-    """Environment: mountaincar, swimmer, halfcheetah, humanoid, humanoidstandup, ant, hopper, walker2d."""
+    env: str | None = None
+    """Environment: mountaincar, swimmer, halfcheetah, humanoid, humanoidstandup, ant, hopper, walker2d (required unless --resume)."""
     agent: str = "ppo"
     """Agent: ppo (the paper's PPO Baseline) or cnap."""
     preset: str = "paper"
@@ -40,6 +62,14 @@ class TrainArgs:
     """Environment steps to train for; default: the preset's."""
     num_envs: int | None = None
     """Parallel environments; default: the preset's."""
+    unroll_length: int | None = None
+    """Steps each environment takes per rollout; default: the preset's."""
+    epochs: int | None = None
+    """PPO epochs per rollout; default: the preset's."""
+    minibatches: int | None = None
+    """Minibatches per epoch; must divide num_envs * unroll_length; default: the preset's."""
+    episode_length: int | None = None
+    """Time limit in steps; default: the environment's (999 for mountaincar, 1000 for MuJoCo)."""
     bins: int | None = None
     """Bins per action dimension; default: the preset's."""
     executor: str | None = None
@@ -52,21 +82,43 @@ class TrainArgs:
     """CNAP: d, tree depth and executor rounds (1-3); default: the preset's."""
     transition_coef: float | None = None
     """CNAP: weight of the transition model's TransE loss; default: the preset's."""
-    eval_episodes: int = 100
-    """Evaluation episodes per seed."""
+    pretrain_episodes: int | None = None
+    """CNAP: random-action episodes the transition model is pre-trained on (0: none); default: the preset's."""
+    eval_episodes: int | None = None
+    """Evaluation episodes per seed; default: 100 (when resuming: the run's)."""
     out: Path = Path("runs")
     """Folder that receives the run folder."""
+    name: str | None = None
+    """Name of the run folder under --out; default: ENV-AGENT-YYYYmmdd-HHMMSS."""
+    resume: Path | None = None
+    """Continue the run in this folder from its newest good checkpoint. Alone, it keeps the run's settings; with --env, the settings given must match the run's."""
+    checkpoint_every: int | None = None
+    """Updates between checkpoints; default: about 20 per run (when resuming: the run's)."""
+    keep_checkpoints: int | None = None
+    """Most recent checkpoints kept; default: 3 (when resuming: the run's)."""
+    wandb: bool = False
+    """Also log to Weights & Biases (needs pip install wandb)."""
+    wandb_project: str = "cnap_jax"
+    """Weights & Biases project for --wandb."""
+
+
+class NonFiniteError(RuntimeError):
+    """A loss, gradient or parameter became NaN or infinite; the message names the update and the quantity."""
 
 
 def config_from_args(args: TrainArgs) -> TrainConfig:
     """The preset for `args.env`, with the command line's overrides applied."""
+    if args.env is None:
+        raise ConfigError("env is required: pass --env NAME (or --resume RUN_DIR to continue a run).")
     config = preset(args.env, args.preset)
-    ppo = config.ppo
-    if args.total_steps is not None:
-        ppo = dataclasses.replace(ppo, total_steps=args.total_steps)
-    if args.num_envs is not None:
-        ppo = dataclasses.replace(ppo, num_envs=args.num_envs)
-    overrides = {
+    ppo_overrides = {
+        "total_steps": args.total_steps,
+        "num_envs": args.num_envs,
+        "unroll_length": args.unroll_length,
+        "num_epochs": args.epochs,
+        "num_minibatches": args.minibatches,
+    }
+    agent_overrides = {
         "kind": args.agent,
         "num_bins": args.bins,
         "executor": args.executor,
@@ -74,125 +126,272 @@ def config_from_args(args: TrainArgs) -> TrainConfig:
         "num_neighbours": args.neighbours,
         "gnn_steps": args.gnn_steps,
         "transition_coef": args.transition_coef,
+        "pretrain_episodes": args.pretrain_episodes,
     }
-    agent = dataclasses.replace(config.agent, **{k: v for k, v in overrides.items() if v is not None})
+    given = lambda overrides: {k: v for k, v in overrides.items() if v is not None}  # noqa: E731
     config = dataclasses.replace(
-        config, agent=agent, ppo=ppo, seed=args.seed, num_seeds=args.seeds, eval_episodes=args.eval_episodes
+        config,
+        ppo=dataclasses.replace(config.ppo, **given(ppo_overrides)),
+        agent=dataclasses.replace(config.agent, **given(agent_overrides)),
+        episode_length=args.episode_length if args.episode_length is not None else config.episode_length,
+        seed=args.seed,
+        num_seeds=args.seeds,
+        eval_episodes=args.eval_episodes if args.eval_episodes is not None else config.eval_episodes,
     )
     validate(config)
     return config
 
 
-def chunk_size(num_updates: int, target_chunks: int = 20) -> int:
-    """The largest divisor of num_updates that still gives about `target_chunks` reports."""
+def chunk_size(num_updates: int, checkpoint_every: int | None = None, start: int = 0, target_chunks: int = 20) -> int:
+    """Updates per jitted chunk: the largest that gives about `target_chunks` reports and ends on every checkpoint.
+
+    It divides `num_updates`, `checkpoint_every` and the update `start` a resumed run
+    continues from, so that every chunk has the same length and one compilation serves all.
+    """
     wanted = max(1, num_updates // target_chunks)
-    return max(d for d in range(1, wanted + 1) if num_updates % d == 0)
+    common = math.gcd(num_updates, checkpoint_every or 0, start)
+    return max(d for d in range(1, wanted + 1) if common % d == 0)
 
 
-def train_with_progress(trainer: Trainer, keys: jax.Array) -> tuple[object, dict[str, np.ndarray], float]:
-    """Trains all seeds in jitted chunks, reporting return and steps/s between chunks.
+def find_non_finite(metrics: dict[str, np.ndarray], params_finite: object, first_update: int) -> str | None:
+    """Names the first non-finite loss term, gradient norm or parameter of a chunk, if any.
 
-    Returns the final states, metrics `[S, U]` per key, and the training wall time.
+    Args:
+      metrics: name -> `[S, C]` values of the chunk's updates; `loss/...` entries are
+        checked (`loss/grad_norm` is the gradients' global norm). `train/episode_return` is
+        NaN by design when no episode ended, so `train/...` is not.
+      params_finite: the parameter tree with one bool `[S]` per leaf: all its values finite.
+      first_update: the update number of the chunk's first column.
+
+    Returns:
+      A sentence naming the update, the quantities and the seeds; None if all is finite.
+    """
+    loss_names = sorted(name for name in metrics if name.startswith("loss/"))
+    num_updates = metrics[loss_names[0]].shape[1]
+    for offset in range(num_updates):
+        bad = {name: np.flatnonzero(~np.isfinite(metrics[name][:, offset])) for name in loss_names}
+        bad = {name: seeds for name, seeds in bad.items() if seeds.size}
+        if bad:
+            seeds = sorted(set(np.concatenate(list(bad.values())).tolist()))
+            return f"non-finite {', '.join(bad)} at update {first_update + offset} (seed {', '.join(map(str, seeds))})"
+    bad_leaves = [
+        (jax.tree_util.keystr(path), np.flatnonzero(~finite))
+        for path, finite in jax.tree_util.tree_leaves_with_path(params_finite)
+        if not finite.all()
+    ]
+    if bad_leaves:
+        names = ", ".join(path for path, _ in bad_leaves)
+        seeds = sorted(set(np.concatenate([seeds for _, seeds in bad_leaves]).tolist()))
+        last_update = first_update + num_updates - 1
+        return f"non-finite parameters {names} after update {last_update} (seed {', '.join(map(str, seeds))})"
+    return None
+
+
+def train_in_chunks(
+    trainer: Trainer,
+    states: TrainState,
+    checkpointer: RunCheckpointer,
+    logger: RunLogger,
+) -> tuple[TrainState, float]:
+    """Trains all seeds from their current update to the end in jitted chunks.
+
+    Between chunks it logs the chunk's metrics, checks losses, gradients and parameters
+    for NaN and inf, reports return and steps/s, and checkpoints every
+    `checkpointer.settings.every` updates and after the last.
+
+    Returns:
+      The final states and the wall time of the chunks.
+
+    Raises:
+      NonFiniteError: a chunk produced a non-finite loss, gradient or parameter; nothing of
+        it was checkpointed.
     """
     config = trainer.config
     num_updates = config.ppo.num_updates
-    chunk = chunk_size(num_updates)
-    init = jax.jit(jax.vmap(trainer.init))
-    run_chunk = jax.jit(jax.vmap(lambda state: trainer.run(state, chunk)))
-    states = init(keys)
-    history: list[dict[str, np.ndarray]] = []
+    start = int(np.asarray(states.update).flat[0])
+    every = checkpointer.settings.every
+    chunk = chunk_size(num_updates, every, start)
+
+    @jax.jit
+    def run_chunk(states: TrainState) -> tuple[TrainState, dict, object]:
+        states, metrics = jax.vmap(lambda state: trainer.run(state, chunk))(states)
+        # One bool per seed and leaf, fetched with the metrics: no extra transfer inside the loop.
+        params_finite = jax.tree.map(
+            lambda leaf: jnp.isfinite(leaf).reshape(leaf.shape[0], -1).all(axis=1), states.params
+        )
+        return states, metrics, params_finite
+
     steps_per_chunk = chunk * config.ppo.batch_size * config.num_seeds
-    start = time.perf_counter()
-    with tqdm.tqdm(total=num_updates * config.ppo.batch_size, unit="step", unit_scale=True, desc="train") as bar:
-        for index in range(num_updates // chunk):
+    elapsed = 0.0
+    bar = tqdm.tqdm(
+        total=num_updates * config.ppo.batch_size,
+        initial=start * config.ppo.batch_size,
+        unit="step",
+        unit_scale=True,
+        desc="train",
+    )
+    with bar:
+        for first in range(start, num_updates, chunk):
             chunk_start = time.perf_counter()
-            states, metrics = run_chunk(states)
-            metrics = jax.device_get(metrics)
-            history.append(metrics)
+            states, metrics, params_finite = run_chunk(states)
+            metrics, params_finite = jax.device_get((metrics, params_finite))
+            chunk_seconds = time.perf_counter() - chunk_start
+            elapsed += chunk_seconds
+            logger.log_updates(metrics, first + 1)
+            problem = find_non_finite(metrics, params_finite, first + 1)
+            if problem is not None:
+                last_good = checkpointer.latest_step()
+                kept = f"checkpoint {checkpointer.step_path(last_good)}" if last_good is not None else "no checkpoint"
+                raise NonFiniteError(f"{problem}; training stopped. The last good {kept} is left in place.")
+            last = first + chunk
+            if last % every == 0 or last == num_updates:
+                checkpointer.save(states)
             returns = metrics["train/episode_return"]
             postfix = {"return": f"{np.nanmean(returns):.2f}" if np.isfinite(returns).any() else "n/a"}
-            if index > 0:  # The first chunk's time is mostly compilation.
-                postfix["steps/s"] = f"{steps_per_chunk / (time.perf_counter() - chunk_start):,.0f}"
+            if first > start:  # The first chunk's time is mostly compilation.
+                postfix["steps/s"] = f"{steps_per_chunk / chunk_seconds:,.0f}"
             bar.set_postfix(postfix)
             bar.update(chunk * config.ppo.batch_size)
-    elapsed = time.perf_counter() - start
-    metrics = {name: np.concatenate([h[name] for h in history], axis=1) for name in history[0]}
-    return states, metrics, elapsed
+    return states, elapsed
 
 
-def write_metrics_csv(metrics: dict[str, np.ndarray], path: Path) -> None:
-    """One row per (seed, update)."""
-    names = sorted(metrics)
-    num_seeds, num_updates = metrics[names[0]].shape
-    with path.open("w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["seed", "update"] + names)
-        for seed in range(num_seeds):
-            for update in range(num_updates):
-                writer.writerow([seed, update + 1] + [float(metrics[name][seed, update]) for name in names])
+def train_run(
+    trainer: Trainer,
+    run_dir: Path,
+    settings: CheckpointSettings,
+    resume: Checkpoint | None = None,
+    wandb_project: str | None = None,
+) -> tuple[TrainState, dict[str, np.ndarray]]:
+    """Trains a new run in `run_dir`, or continues `resume`, then evaluates it and writes the run folder.
+
+    Args:
+      trainer: the run's trainer.
+      run_dir: the run folder; created if missing.
+      settings: checkpoint cadence and retention.
+      resume: the checkpoint to continue from (of this run folder and configuration).
+      wandb_project: also log to this Weights & Biases project.
+
+    Returns:
+      The final train states of all seeds `[S, ...]`, and the evaluation returns `[S, E]` of
+      each mode, "greedy" and "sampled".
+
+    Raises:
+      NonFiniteError: the NaN guard stopped training.
+    """
+    config = trainer.config
+    run_dir = Path(run_dir).absolute()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if resume is None:
+        _write_atomically(run_dir / "config.json", json.dumps(config_to_json(config), indent=2))
+    checkpointer = RunCheckpointer(run_dir, config, settings)
+    logger = RunLogger(run_dir, config, None if resume is None else resume.step, wandb_project)
+    try:
+        if resume is None:
+            states = jax.jit(jax.vmap(trainer.init))(train_keys(config))
+            checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
+        else:
+            states = resume.state
+        states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger)
+
+        eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
+        returns = {
+            mode: evaluate_seeds(
+                trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config, greedy=greedy
+            )
+            for mode, greedy in (("greedy", True), ("sampled", False))
+        }
+        for mode, mode_returns in returns.items():
+            print(format_summary(mode, mode_returns))
+        logger.log_eval(returns, config.ppo.num_updates)
+    finally:
+        checkpointer.close()
+        logger.close()
+
+    _write_atomically(
+        run_dir / "eval.json",
+        json.dumps(
+            {**{mode: summarize(r) for mode, r in returns.items()}, "train_seconds": train_seconds, "jax": jax.__version__},
+            indent=2,
+        ),
+    )
+    metrics = read_metrics(run_dir)
+    plot_learning_curves(
+        {paper_label(config.agent.kind, config.agent.executor): (metrics["train/env_steps"][0], metrics["train/episode_return"])},
+        run_dir / "learning_curve.png",
+        title=config.env,
+    )
+    with ocp.StandardCheckpointer() as exporter:
+        exporter.save(run_dir / "params", {"params": states.params, "obs_stats": states.obs_stats}, force=True)
+    print(f"trained in {train_seconds:.1f} s; run folder: {run_dir}")
+    return states, returns
 
 
-def summarize(returns: np.ndarray) -> dict[str, float]:
-    """Mean and std over all episodes `[S, E]`, and the std of the per-seed means."""
-    return {
-        "mean": float(returns.mean()),
-        "std": float(returns.std()),
-        "std_over_seeds": float(returns.mean(axis=1).std()),
-        "episodes": int(returns.size),
-    }
+def _write_atomically(path: Path, text: str) -> None:
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_text(text)
+    os.replace(temporary, path)
+
+
+def prepare_new_run(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings]:
+    config = config_from_args(args)
+    trainer = trainer_for(config)
+    name = args.name or f"{config.env}-{config.agent.kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+    run_dir = (args.out / name).absolute()
+    if (run_dir / CHECKPOINT_DIR).exists():
+        raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise CheckpointError(f"{run_dir} exists and is not empty; choose another --name or --out.")
+    settings = CheckpointSettings(
+        every=args.checkpoint_every or chunk_size(config.ppo.num_updates),
+        keep=args.keep_checkpoints or DEFAULT_KEEP_CHECKPOINTS,
+    )
+    return trainer, run_dir, settings
+
+
+def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, Checkpoint]:
+    requested = config_from_args(args) if args.env is not None else None
+    run_dir = args.resume.absolute()
+    checkpoint = restore_latest(run_dir, abstract_train_state, requested)
+    if checkpoint.rejected:
+        moved = set_aside(run_dir, [step for step, _ in checkpoint.rejected])
+        for (step, reason), path in zip(checkpoint.rejected, moved):
+            print(f"warning: checkpoint {step} is unusable ({reason}); moved to {path}.", file=sys.stderr)
+    config = checkpoint.config
+    if args.eval_episodes is not None:
+        config = dataclasses.replace(config, eval_episodes=args.eval_episodes)
+    settings = CheckpointSettings(
+        every=args.checkpoint_every or checkpoint.settings.every,
+        keep=args.keep_checkpoints or checkpoint.settings.keep,
+    )
+    return trainer_for(config), run_dir, settings, checkpoint
 
 
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(TrainArgs, args=argv)
     try:
-        config = config_from_args(args)
-        trainer = make_train(config)
-    except ConfigError as error:
+        for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
+            if value is not None and value < 1:
+                raise ConfigError(f"{flag} must be positive; got {value}.")
+        resume = None
+        if args.resume is not None:
+            trainer, run_dir, settings, resume = prepare_resume(args)
+        else:
+            trainer, run_dir, settings = prepare_new_run(args)
+    except (ConfigError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    config = trainer.config
     ppo = config.ppo
     print(
         f"{config.env}: agent {config.agent.kind}, {config.num_seeds} seed(s), {ppo.num_updates} updates of "
         f"{ppo.num_envs} envs x {ppo.unroll_length} steps ({ppo.num_updates * ppo.batch_size:,} steps), "
         f"{config.agent.num_bins} bins, devices {jax.devices()}"
     )
-    base_key = jax.random.PRNGKey(config.seed)
-    train_keys = jax.random.split(jax.random.fold_in(base_key, 0), config.num_seeds)
-    eval_keys = jax.random.split(jax.random.fold_in(base_key, 1), config.num_seeds)
-
-    states, metrics, train_seconds = train_with_progress(trainer, train_keys)
-
-    eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
-    results = {}
-    for mode, greedy in (("greedy", True), ("sampled", False)):
-        run_eval = jax.jit(
-            jax.vmap(
-                lambda params, stats, key: evaluate(
-                    trainer.agent, params, stats, key, env=eval_env, config=config, greedy=greedy
-                )
-            )
-        )
-        returns = np.asarray(run_eval(states.params, states.obs_stats, eval_keys))
-        results[mode] = summarize(returns)
-        print(
-            f"eval/{mode}_return: {results[mode]['mean']:.2f} +- {results[mode]['std']:.2f} "
-            f"over {config.eval_episodes} episodes x {config.num_seeds} seed(s) "
-            f"(std of seed means {results[mode]['std_over_seeds']:.2f})"
-        )
-
-    run_dir = (args.out / f"{config.env}-{config.agent.kind}-{time.strftime('%Y%m%d-%H%M%S')}").absolute()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(config), indent=2))
-    (run_dir / "eval.json").write_text(
-        json.dumps({**results, "train_seconds": train_seconds, "jax": jax.__version__}, indent=2)
-    )
-    write_metrics_csv(metrics, run_dir / "metrics.csv")
-    plot_learning_curves(
-        {config.agent.kind: (metrics["train/env_steps"][0], metrics["train/episode_return"])},
-        run_dir / "learning_curve.png",
-        title=config.env,
-    )
-    with ocp.StandardCheckpointer() as checkpointer:
-        checkpointer.save(run_dir / "params", {"params": states.params, "obs_stats": states.obs_stats})
-    print(f"trained in {train_seconds:.1f} s; run folder: {run_dir}")
+    if resume is not None:
+        print(f"resuming {run_dir} from checkpoint {resume.step} of {ppo.num_updates} updates")
+    try:
+        train_run(trainer, run_dir, settings, resume, args.wandb_project if args.wandb else None)
+    except NonFiniteError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 3
     return 0

@@ -6,6 +6,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from cnap_jax import distributions
 from cnap_jax.config import TrainConfig
@@ -68,3 +69,82 @@ def evaluate(
     initial = (env_state, jnp.zeros(env.num_envs, bool), jnp.zeros(env.num_envs, jnp.float32))
     (_, _, returns), _ = jax.lax.scan(step, initial, jax.random.split(run_key, env.episode_length))
     return returns
+
+
+def evaluate_seeds(
+    agent: Agent,
+    params: Params,
+    obs_stats: RunningMeanStd,
+    keys: jax.Array,
+    *,
+    env: VectorEnv,
+    config: TrainConfig,
+    greedy: bool,
+) -> np.ndarray:
+    """`evaluate` for every seed at once: params and statistics `[S, ...]`, keys `[S, 2]` -> returns `[S, E]`."""
+    run = jax.jit(
+        jax.vmap(lambda p, stats, key: evaluate(agent, p, stats, key, env=env, config=config, greedy=greedy))
+    )
+    return np.asarray(run(params, obs_stats, keys))
+
+
+def summarize(returns: np.ndarray) -> dict[str, float]:
+    """Mean and std over all episodes `[S, E]`, and the std of the per-seed means."""
+    return {
+        "mean": float(returns.mean()),
+        "std": float(returns.std()),
+        "std_over_seeds": float(returns.mean(axis=1).std()),
+        "episodes": int(returns.size),
+    }
+
+
+def format_summary(mode: str, returns: np.ndarray) -> str:
+    """One line: `eval/<mode>_return: mean +- std over E episodes x S seed(s) (...)`."""
+    summary = summarize(returns)
+    num_seeds, episodes = returns.shape
+    return (
+        f"eval/{mode}_return: {summary['mean']:.2f} +- {summary['std']:.2f} "
+        f"over {episodes} episodes x {num_seeds} seed(s) (std of seed means {summary['std_over_seeds']:.2f})"
+    )
+
+
+def record_episode(
+    agent: Agent,
+    params: Params,
+    obs_stats: RunningMeanStd,
+    key: jax.Array,
+    *,
+    env: VectorEnv,
+    config: TrainConfig,
+    greedy: bool,
+) -> tuple[object, float]:
+    """The states of one episode, for rendering.
+
+    Args:
+      env: a one-env `VectorEnv`.
+
+    Returns:
+      The env-specific inner state (`EnvState.inner`) at every step of the first episode,
+      from the reset on, as host arrays `[L, ...]` (the state the episode ended in is
+      replaced by the next reset, so the last one shown is the step before), and the
+      episode's undiscounted return.
+    """
+    reset_key, run_key = jax.random.split(key)
+    policy = functools.partial(act, agent, params, obs_stats, env=env, config=config, greedy=greedy)
+
+    def step(env_state, step_key):
+        next_state = env.step(env_state, policy(env_state.obs, step_key))
+        return next_state, (next_state.inner, next_state.terminated | next_state.truncated, next_state.completed_return)
+
+    @jax.jit
+    def run(reset_key, run_key):
+        initial = env.reset(reset_key)
+        _, (inners, done, completed) = jax.lax.scan(step, initial, jax.random.split(run_key, env.episode_length))
+        first_and_rest = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), initial.inner, inners)
+        return first_and_rest, done[:, 0], completed[:, 0]
+
+    inners, done, completed = jax.device_get(run(reset_key, run_key))
+    # The time limit ends every episode within the scan.
+    end = int(np.argmax(done))
+    states = jax.tree.map(lambda leaf: leaf[: end + 1, 0], inners)
+    return states, float(completed[end])

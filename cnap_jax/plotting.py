@@ -4,15 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+# The object API draws without pyplot's global backend, so that plotting in a notebook or a
+# headless process works alike.
+from matplotlib.figure import Figure
 
 
 def plot_learning_curves(
-    curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str = ""
+    curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str = "", ylabel: str = "episode return"
 ) -> None:
     """Draws one line per label: mean over seeds and a band of one std.
 
@@ -21,8 +20,10 @@ def plot_learning_curves(
         finished episode and is skipped.
       path: PNG to write.
       title: figure title.
+      ylabel: y-axis label.
     """
-    figure, axis = plt.subplots(figsize=(5, 3.5))
+    figure = Figure(figsize=(5, 3.5))
+    axis = figure.subplots()
     for label, (steps, returns) in curves.items():
         returns = np.atleast_2d(returns)
         keep = np.isfinite(returns).any(axis=0)
@@ -31,10 +32,16 @@ def plot_learning_curves(
         (line,) = axis.plot(steps[keep], mean, label=label)
         axis.fill_between(steps[keep], mean - std, mean + std, color=line.get_color(), alpha=0.25)
     axis.set_xlabel("environment steps")
-    axis.set_ylabel("episode return")
+    axis.set_ylabel(ylabel)
     axis.set_title(title)
     axis.legend()
     axis.grid(alpha=0.3)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
-    plt.close(figure)
+
+
+def paper_label(agent_kind: str, executor: str) -> str:
+    """The paper's name of an agent: PPO (the baseline), CNAP-R (Erdős–Rényi executor) or CNAP-B (binary)."""
+    if agent_kind == "ppo":
+        return "PPO"
+    return {"erdos_renyi": "CNAP-R", "binary": "CNAP-B"}.get(executor, f"CNAP ({executor})")

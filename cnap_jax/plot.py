@@ -1,0 +1,91 @@
+"""`python -m cnap_jax.plot RUN_DIR [RUN_DIR ...]`: learning curves of several runs on one figure.
+
+Each curve is the mean over seeds with a shaded band of one standard deviation, against
+environment steps, as in the paper's figures. Curves are labelled with the paper's agent
+names (PPO, CNAP-R, CNAP-B) unless `--labels` says otherwise; runs with the same label are
+pooled, so that seeds trained in separate runs form one curve.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from cnap_jax.checkpointing import config_from_json
+from cnap_jax.plotting import paper_label, plot_learning_curves
+from cnap_jax.run_logging import read_metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class PlotArgs:
+    """Draw the learning curves of run folders on one figure (mean over seeds and a band of one std)."""
+
+    run_dirs: tyro.conf.Positional[tuple[Path, ...]]
+    """Run folders written by python -m cnap_jax.train."""
+    out: Path = Path("learning_curves.png")
+    """PNG to write."""
+    metric: str = "train/episode_return"
+    """Column of metrics.csv to draw, e.g. train/episode_return or loss/value."""
+    labels: tuple[str, ...] | None = None
+    """One label per run folder; runs with the same label are pooled over their seeds. Default: PPO, CNAP-R or CNAP-B."""
+    title: str | None = None
+    """Figure title; default: the runs' environments."""
+
+
+def curves_from_runs(
+    run_dirs: list[Path], labels: list[str] | None = None, metric: str = "train/episode_return"
+) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str]]:
+    """The curves of `plot_learning_curves` from run folders, and the runs' environments.
+
+    Returns:
+      label -> (environment steps `[U]`, metric `[S, U]` pooled over the label's runs), and
+      the environment names in order of first appearance.
+
+    Raises:
+      ValueError: a run lacks the metric, `labels` does not match `run_dirs`, or runs with one
+        label were trained for different numbers of steps.
+    """
+    if labels is not None and len(labels) != len(run_dirs):
+        raise ValueError(f"give one label per run folder: {len(labels)} labels for {len(run_dirs)} folders.")
+    curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    envs: list[str] = []
+    for index, run_dir in enumerate(run_dirs):
+        config = config_from_json(json.loads((Path(run_dir) / "config.json").read_text()))
+        metrics = read_metrics(run_dir)
+        if metric not in metrics:
+            raise ValueError(f"{run_dir}/metrics.csv has no column {metric!r}.")
+        label = labels[index] if labels is not None else paper_label(config.agent.kind, config.agent.executor)
+        steps, values = metrics["train/env_steps"][0], metrics[metric]
+        if label in curves:
+            pooled_steps, pooled_values = curves[label]
+            if not np.array_equal(pooled_steps, steps):
+                raise ValueError(f"the runs labelled {label!r} differ in their environment steps; label them apart with --labels.")
+            values = np.concatenate([pooled_values, values])
+        curves[label] = (steps, values)
+        if config.env not in envs:
+            envs.append(config.env)
+    return curves, envs
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(PlotArgs, args=argv)
+    try:
+        curves, envs = curves_from_runs(list(args.run_dirs), list(args.labels) if args.labels else None, args.metric)
+    except (OSError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    title = args.title if args.title is not None else ", ".join(envs)
+    ylabel = "episode return" if args.metric == "train/episode_return" else args.metric
+    plot_learning_curves(curves, args.out, title=title, ylabel=ylabel)
+    seeds = ", ".join(f"{label} ({values.shape[0]} seed(s))" for label, (_, values) in curves.items())
+    print(f"wrote {args.out}: {seeds}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

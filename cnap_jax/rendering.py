@@ -1,0 +1,150 @@
+"""Frames of a recorded episode: MuJoCo's renderer for the MJX envs, matplotlib for MountainCar.
+
+MuJoCo renders headless through EGL or OSMesa, and it reads its choice, `MUJOCO_GL`, once,
+when `mujoco` is first imported. `select_gl_backend` therefore runs before anything imports
+mujoco (`python -m cnap_jax.evaluate` calls it first thing): it keeps a `MUJOCO_GL` that is
+already set, and otherwise picks EGL on a GPU and OSMesa on CPU, or the other one where only
+that one is installed (Mesa's EGL renders in software on CPU). `mujoco` and `brax` are
+imported inside the functions that need them, so that importing this module leaves that
+choice open.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import importlib.resources
+import os
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+import jax
+import matplotlib.image
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+GL_LIBRARIES = {"egl": "EGL", "osmesa": "OSMesa"}
+"""MuJoCo's headless backends and the shared library each one loads."""
+
+
+class RenderingUnavailable(RuntimeError):
+    """Frames or a video cannot be made here; the message says why and what to install or set."""
+
+
+def select_gl_backend() -> str | None:
+    """Sets `MUJOCO_GL` for headless rendering if it is unset and mujoco is not imported yet.
+
+    Returns:
+      The backend in effect (`MUJOCO_GL`), or None where none is set and none can be chosen
+      (no EGL or OSMesa library, or mujoco was imported first with its default, GLFW).
+    """
+    if os.environ.get("MUJOCO_GL"):
+        return os.environ["MUJOCO_GL"]
+    if "mujoco" in sys.modules:
+        return None
+    preferred = ("egl", "osmesa") if jax.default_backend() == "gpu" else ("osmesa", "egl")
+    for backend in preferred:
+        if ctypes.util.find_library(GL_LIBRARIES[backend]):
+            os.environ["MUJOCO_GL"] = backend
+            return backend
+    return None
+
+
+def _unavailable_message(cause: str) -> str:
+    backend = os.environ.get("MUJOCO_GL")
+    in_effect = f"MUJOCO_GL={backend}" if backend else "no headless backend (MUJOCO_GL is unset)"
+    return (
+        f"MuJoCo cannot render here with {in_effect}: {cause}. Rendering needs EGL (on a GPU, or Mesa's "
+        "libEGL in software) or OSMesa (apt-get install libosmesa6); set MUJOCO_GL=egl or MUJOCO_GL=osmesa "
+        "before Python imports mujoco, or let python -m cnap_jax.evaluate choose."
+    )
+
+
+def mujoco_model(env_name: str) -> Any:
+    """The `mujoco.MjModel` that environment `env_name` simulates through MJX."""
+    import mujoco
+
+    if env_name == "swimmer":
+        return mujoco.MjModel.from_xml_path(str(importlib.resources.files("cnap_jax") / "assets" / "swimmer.xml"))
+    from brax import envs as brax_envs
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
+        return brax_envs.get_environment(env_name, backend="mjx").sys.mj_model
+
+
+def mujoco_frames(env_name: str, qpos: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Renders joint positions `[L, nq]` of `env_name` from its tracking camera: `[L, height, width, 3]` uint8."""
+    import mujoco
+
+    model = mujoco_model(env_name)
+    data = mujoco.MjData(model)
+    try:
+        renderer = mujoco.Renderer(model, height, width)
+    except Exception as error:  # noqa: BLE001 - every backend fails in its own way.
+        raise RenderingUnavailable(_unavailable_message(f"{type(error).__name__}: {error}")) from error
+    camera = "track" if "track" in [model.camera(i).name for i in range(model.ncam)] else -1
+    frames = []
+    with renderer:
+        for positions in qpos:
+            data.qpos[:] = positions
+            mujoco.mj_forward(model, data)
+            renderer.update_scene(data, camera=camera)
+            frames.append(renderer.render())
+    return np.stack(frames)
+
+
+def mountaincar_frames(positions: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Draws the car at positions `[L]` on gymnasium's hill, y = 0.45 sin(3x) + 0.55: `[L, height, width, 3]` uint8."""
+    dpi = 100
+    figure = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)
+    canvas = FigureCanvasAgg(figure)
+    axis = figure.subplots()
+    hill = np.linspace(-1.2, 0.6, 200)
+    height_of = lambda x: 0.45 * np.sin(3 * x) + 0.55  # noqa: E731
+    axis.plot(hill, height_of(hill), color="black")
+    axis.plot([0.45, 0.45], [height_of(0.45), height_of(0.45) + 0.15], color="tab:green", linewidth=2)
+    (car,) = axis.plot([], [], "o", color="tab:red", markersize=10)
+    axis.set_xlim(-1.2, 0.6)
+    axis.set_ylim(0.0, 1.25)
+    axis.set_axis_off()
+    figure.subplots_adjust(0, 0, 1, 1)
+    frames = []
+    for position in positions:
+        car.set_data([position], [height_of(position) + 0.04])
+        canvas.draw()
+        frames.append(np.asarray(canvas.buffer_rgba())[..., :3].copy())
+    return np.stack(frames)
+
+
+def episode_frames(env_name: str, inner_states: Any, width: int = 320, height: int = 240) -> np.ndarray:
+    """Frames `[L, height, width, 3]` of the inner env states `[L, ...]` of `evaluation.record_episode`."""
+    if env_name == "mountaincar":
+        return mountaincar_frames(np.asarray(inner_states)[:, 0], width, height)
+    # brax envs keep MuJoCo's state in State.pipeline_state; the swimmer's inner state is it.
+    data = getattr(inner_states, "pipeline_state", inner_states)
+    return mujoco_frames(env_name, np.asarray(data.qpos), width, height)
+
+
+def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
+    """Writes frames `[L, H, W, 3]` as an H.264 MP4 (needs imageio and imageio-ffmpeg)."""
+    try:
+        import imageio.v2 as imageio  # Optional: only videos need it.
+        import imageio_ffmpeg  # noqa: F401 - imageio's ffmpeg plugin; ships its own ffmpeg.
+    except ImportError as error:
+        raise RenderingUnavailable(
+            f"writing an MP4 needs imageio and imageio-ffmpeg ({error}): pip install imageio imageio-ffmpeg"
+        ) from error
+    imageio.mimwrite(path, list(frames), fps=fps, codec="libx264", quality=7)
+
+
+def write_frame_strip(frames: np.ndarray, path: Path, count: int = 8) -> np.ndarray:
+    """Writes `count` frames `[L, H, W, 3]` spread evenly over the episode side by side as a PNG; returns the strip."""
+    picked = frames[np.linspace(0, len(frames) - 1, count).round().astype(int)]
+    # A white gap of 4 pixels tells the frames apart.
+    gap = np.full((picked.shape[1], 4, picked.shape[3]), 255, np.uint8)
+    strip = np.concatenate([part for frame in picked for part in (frame, gap)][:-1], axis=1)
+    matplotlib.image.imsave(path, strip)
+    return strip

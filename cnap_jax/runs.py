@@ -1,0 +1,108 @@
+"""Run folders: the seeds' keys, the shape of their train state, and loading a trained policy back.
+
+`load_policy(run_dir)` restores the newest good checkpoint of a run folder written by
+`python -m cnap_jax.train` and returns its policy as one jitted function:
+
+    policy = load_policy("runs/mountaincar-ppo-20270101-120000")
+    actions = policy(obs, jax.random.PRNGKey(0))  # obs [O] or [B, O] -> actions [D] or [B, D]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import warnings
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+
+from cnap_jax.checkpointing import restore_latest
+from cnap_jax.config import TrainConfig
+from cnap_jax.evaluation import act
+from cnap_jax.train import TrainState, Trainer, make_train
+
+
+def train_keys(config: TrainConfig) -> jax.Array:
+    """`[S, 2]` keys of the training seeds."""
+    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 0), config.num_seeds)
+
+
+def eval_keys(config: TrainConfig) -> jax.Array:
+    """`[S, 2]` keys of the final evaluation, disjoint from the training keys."""
+    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 1), config.num_seeds)
+
+
+@functools.lru_cache(maxsize=8)
+def trainer_for(config: TrainConfig) -> Trainer:
+    """`make_train(config)`, built once per configuration (a CNAP agent loads its executor)."""
+    return make_train(config)
+
+
+def abstract_train_state(config: TrainConfig) -> TrainState:
+    """The shapes and dtypes of the train state of all seeds `[S, ...]`, without computing it."""
+    return jax.eval_shape(jax.vmap(trainer_for(config).init), train_keys(config))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainedRun:
+    """A run folder's configuration and the state of its newest good checkpoint.
+
+    Attributes:
+      run_dir: the run folder.
+      trainer: the run's trainer (its agent, environment and configuration).
+      state: the train state of all seeds, host arrays `[S, ...]`.
+      step: the update the checkpoint was saved after.
+    """
+
+    run_dir: Path
+    trainer: Trainer
+    state: TrainState
+    step: int
+
+    @property
+    def config(self) -> TrainConfig:
+        return self.trainer.config
+
+
+def load_run(run_dir: Path | str) -> TrainedRun:
+    """Restores the newest good checkpoint of a run folder; warns about newer ones that were unusable.
+
+    Raises:
+      CheckpointError: the folder has no usable checkpoint.
+    """
+    run_dir = Path(run_dir)
+    checkpoint = restore_latest(run_dir, abstract_train_state)
+    for step, reason in checkpoint.rejected:
+        warnings.warn(f"{run_dir}: checkpoint {step} is unusable ({reason}); using {checkpoint.step}.", stacklevel=2)
+    return TrainedRun(run_dir=run_dir, trainer=trainer_for(checkpoint.config), state=checkpoint.state, step=checkpoint.step)
+
+
+def load_policy(run_dir: Path | str, seed_index: int = 0, greedy: bool = True) -> Callable[[Any, jax.Array], jax.Array]:
+    """The trained policy of one seed of a run folder, jitted.
+
+    Args:
+      run_dir: a run folder written by `python -m cnap_jax.train`.
+      seed_index: which of the run's seeds.
+      greedy: act with each dimension's most likely bin; False samples from the policy.
+
+    Returns:
+      `policy_fn(obs, key)`: raw observations `[O]` or `[B, O]` (normalized inside with the
+      run's statistics) to continuous actions `[D]` or `[B, D]`. `key` drives sampling and
+      CNAP's planning tree.
+    """
+    run = load_run(run_dir)
+    if not 0 <= seed_index < run.config.num_seeds:
+        raise ValueError(f"seed_index must lie in [0, {run.config.num_seeds}); got {seed_index}.")
+    params, obs_stats = jax.tree.map(lambda leaf: leaf[seed_index], (run.state.params, run.state.obs_stats))
+    env = run.trainer.env
+    config = run.config
+
+    @jax.jit
+    def policy_fn(obs: jax.Array, key: jax.Array) -> jax.Array:
+        batch = obs if obs.ndim == 2 else obs[None]
+        actions = act(run.trainer.agent, params, obs_stats, batch, key, env=env, config=config, greedy=greedy)
+        return actions if obs.ndim == 2 else actions[0]
+
+    return policy_fn
+

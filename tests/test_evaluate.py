@@ -1,0 +1,147 @@
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import matplotlib.image
+import numpy as np
+import pytest
+
+from cnap_jax import distributions, evaluate
+from cnap_jax.discretization import bins_to_actions
+from cnap_jax.evaluation import act
+from cnap_jax.runs import load_policy
+from cnap_jax.train import normalize_observations
+from tiny_runs import TINY_ARGS, reference_run, xla_cache_env
+
+
+def raw_observations(count: int) -> jax.Array:
+    """MountainCar observations (position, velocity) spread over the state space."""
+    key_position, key_velocity = jax.random.split(jax.random.PRNGKey(7))
+    return jnp.stack(
+        [
+            jax.random.uniform(key_position, (count,), minval=-1.2, maxval=0.6),
+            jax.random.uniform(key_velocity, (count,), minval=-0.07, maxval=0.07),
+        ],
+        axis=1,
+    )
+
+
+@pytest.mark.parametrize("seed_index", [0, 1])
+def test_load_policy_acts_as_the_training_time_policy(tmp_path_factory, seed_index):
+    reference = reference_run(tmp_path_factory)
+    trainer, config = reference.trainer, reference.trainer.config
+    params, obs_stats = jax.tree.map(lambda leaf: leaf[seed_index], (reference.states.params, reference.states.obs_stats))
+    obs = raw_observations(16)
+    key = jax.random.PRNGKey(3)
+
+    # What the rollout computes, jitted as there: normalize with the running statistics, apply,
+    # take each dimension's most likely bin, map bins to actions.
+    @jax.jit
+    def training_time_greedy(obs, key):
+        normalized = normalize_observations(obs_stats, obs, config.normalization)
+        output = jax.vmap(trainer.agent.apply, in_axes=(None, 0, 0))(params, normalized, jax.random.split(key, len(obs)))
+        spec = trainer.env.action_spec
+        return bins_to_actions(jax.vmap(distributions.mode)(output.logits), spec.low, spec.high, config.agent.num_bins)
+
+    greedy = training_time_greedy(obs, key)
+
+    policy = load_policy(reference.run_dir, seed_index=seed_index)
+    np.testing.assert_array_equal(policy(obs, key), greedy)
+    np.testing.assert_array_equal(policy(obs[3], key), greedy[3])
+    assert len(np.unique(np.asarray(greedy))) > 1, "a policy that does one thing everywhere tests little"
+
+    sampled = load_policy(reference.run_dir, seed_index=seed_index, greedy=False)
+    expected = jax.jit(
+        lambda obs, key: act(trainer.agent, params, obs_stats, obs, key, env=trainer.env, config=config, greedy=False)
+    )(obs, key)
+    np.testing.assert_array_equal(sampled(obs, key), expected)
+
+
+def test_load_policy_rejects_a_seed_the_run_does_not_have(tmp_path_factory):
+    with pytest.raises(ValueError, match=r"seed_index must lie in \[0, 2\)"):
+        load_policy(reference_run(tmp_path_factory).run_dir, seed_index=2)
+
+
+def test_evaluate_cli_reproduces_the_run_s_evaluation_and_draws_frames(tmp_path_factory, tmp_path, capsys):
+    run_dir = reference_run(tmp_path_factory).run_dir
+    strip = tmp_path / "frames.png"
+    capsys.readouterr()
+    assert evaluate.main([str(run_dir), "--episodes", "5", "--frames", str(strip)]) == 0
+    printed = capsys.readouterr().out
+    # Same evaluation keys and episode count as the training run's final evaluation.
+    greedy = json.loads((run_dir / "eval.json").read_text())["greedy"]
+    assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes x 2 seed(s)" in printed
+    image = matplotlib.image.imread(strip)
+    assert image.shape[:2] == (240, 8 * 320 + 7 * 4)
+    frames = [image[:, i * 324 : i * 324 + 320, :3] for i in range(8)]
+    assert not np.array_equal(frames[0], frames[-1]), "the car should move during the episode"
+
+
+def test_evaluate_cli_writes_a_video(tmp_path_factory, tmp_path, capsys):
+    imageio = pytest.importorskip("imageio.v2")
+    pytest.importorskip("imageio_ffmpeg")
+    video = tmp_path / "episode.mp4"
+    capsys.readouterr()
+    assert evaluate.main([str(reference_run(tmp_path_factory).run_dir), "--episodes", "1", "--video", str(video)]) == 0
+    printed = capsys.readouterr().out
+    num_frames = int(printed.split("recorded one greedy episode of seed 0: ")[1].split(" frames")[0])
+    reader = imageio.get_reader(video)
+    assert reader.count_frames() == num_frames
+    assert reader.get_meta_data()["size"] == (320, 240)
+
+
+def test_evaluate_cli_on_a_folder_without_checkpoints(tmp_path, capsys):
+    assert evaluate.main([str(tmp_path)]) == 2
+    assert "has no checkpoints/ folder" in capsys.readouterr().err
+
+
+RENDER_SCRIPT = """
+from cnap_jax import rendering
+backend = rendering.select_gl_backend()
+import numpy as np
+model = rendering.mujoco_model("swimmer")
+try:
+    frames = rendering.mujoco_frames("swimmer", np.stack([model.qpos0, model.qpos0 + 0.5]), 64, 48)
+except rendering.RenderingUnavailable as error:
+    print("UNAVAILABLE", error)
+else:
+    np.save("frames.npy", frames)
+    print("RENDERED with", backend)
+"""
+
+
+def test_mujoco_renders_headless_or_says_why(tmp_path):
+    # A fresh process: MuJoCo reads MUJOCO_GL when it is first imported, and this one has imported it.
+    env = {name: value for name, value in os.environ.items() if name != "MUJOCO_GL"}
+    result = subprocess.run(
+        [sys.executable, "-c", RENDER_SCRIPT], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    if "UNAVAILABLE" in result.stdout:
+        assert "EGL" in result.stdout and "OSMesa" in result.stdout
+        pytest.skip(f"no headless OpenGL here: {result.stdout.strip()}")
+    frames = np.load(tmp_path / "frames.npy")
+    assert frames.shape == (2, 48, 64, 3) and frames.dtype == np.uint8
+    assert frames[0].std() > 10, "a blank frame"
+    assert np.abs(frames[0].astype(int) - frames[1]).mean() > 1, "moving the joints should change the picture"
+
+
+@pytest.mark.slow
+def test_evaluate_cli_renders_a_mujoco_run(tmp_path):
+    env = xla_cache_env(tmp_path / "xla_cache")
+    args = [*TINY_ARGS[TINY_ARGS.index("--seeds"):], "--env", "swimmer", "--out", str(tmp_path), "--name", "swimmer"]
+    trained = subprocess.run([sys.executable, "-m", "cnap_jax.train", *args], env=env, capture_output=True, text=True, timeout=900)
+    assert trained.returncode == 0, trained.stderr
+    strip = tmp_path / "swimmer.png"
+    result = subprocess.run(
+        [sys.executable, "-m", "cnap_jax.evaluate", str(tmp_path / "swimmer"), "--episodes", "2", "--frames", str(strip)],
+        env=env, capture_output=True, text=True, timeout=600,
+    )
+    if result.returncode == 3 and "MuJoCo cannot render here" in result.stderr:
+        pytest.skip(result.stderr.strip())
+    assert result.returncode == 0, result.stderr
+    assert "eval/greedy_return:" in result.stdout
+    assert matplotlib.image.imread(strip).shape[:2] == (240, 8 * 320 + 7 * 4)

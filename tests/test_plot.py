@@ -1,0 +1,40 @@
+import shutil
+
+import matplotlib.image
+import numpy as np
+
+from cnap_jax import plot
+from tiny_runs import reference_run
+
+
+def test_plot_cli_draws_runs_on_one_figure(tmp_path_factory, tmp_path, capsys):
+    run_dir = reference_run(tmp_path_factory).run_dir
+    second = tmp_path / "second"
+    shutil.copytree(run_dir, second)
+    out = tmp_path / "curves.png"
+
+    # Two PPO runs pool into one curve over their 2 + 2 seeds.
+    assert plot.main([str(run_dir), str(second), "--out", str(out)]) == 0
+    assert "PPO (4 seed(s))" in capsys.readouterr().out
+    image = matplotlib.image.imread(out)
+    assert image.shape[0] > 100 and image[..., :3].std() > 0.05
+
+    assert plot.main([str(run_dir), str(second), "--labels", "a", "b", "--metric", "loss/value", "--out", str(out)]) == 0
+    assert "a (2 seed(s)), b (2 seed(s))" in capsys.readouterr().out
+
+
+def test_curves_pool_seeds_and_refuse_mismatched_runs(tmp_path_factory, tmp_path, capsys):
+    run_dir = reference_run(tmp_path_factory).run_dir
+    curves, envs = plot.curves_from_runs([run_dir, run_dir])
+    steps, returns = curves["PPO"]
+    assert envs == ["mountaincar"] and returns.shape == (4, len(steps))
+    np.testing.assert_array_equal(returns[:2], returns[2:])
+
+    shorter = tmp_path / "shorter"
+    shutil.copytree(run_dir, shorter)
+    lines = (shorter / "metrics.csv").read_text().splitlines(keepends=True)
+    (shorter / "metrics.csv").write_text("".join(lines[:-4]))
+    assert plot.main([str(run_dir), str(shorter), "--out", str(tmp_path / "x.png")]) == 2
+    assert "differ in their environment steps" in capsys.readouterr().err
+    assert plot.main([str(run_dir), "--labels", "a", "b"]) == 2
+    assert "one label per run folder" in capsys.readouterr().err

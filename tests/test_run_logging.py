@@ -1,0 +1,97 @@
+import builtins
+import dataclasses
+import json
+import struct
+from collections import defaultdict
+
+import jax
+import numpy as np
+import pytest
+from tensorboardX.proto import event_pb2
+
+from cnap_jax import train
+from cnap_jax.checkpointing import CheckpointSettings
+from cnap_jax.cli import train_run
+from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig, preset
+from cnap_jax.executor import init_executor, processor_params_of
+from cnap_jax.run_logging import RunLogger, read_metrics
+from tiny_runs import NUM_UPDATES, reference_run
+
+
+def read_scalars(folder) -> dict[str, dict[int, float]]:
+    """tag -> {step: value} of the TensorBoard event files in a folder (TFRecord: length, crc, event, crc)."""
+    scalars = defaultdict(dict)
+    for path in sorted(folder.glob("events.out.tfevents.*")):
+        data, offset = path.read_bytes(), 0
+        while offset < len(data):
+            (length,) = struct.unpack("<Q", data[offset : offset + 8])
+            event = event_pb2.Event.FromString(data[offset + 12 : offset + 12 + length])
+            offset += 12 + length + 4
+            for value in event.summary.value:
+                scalars[value.tag][event.step] = value.simple_value
+    return scalars
+
+
+def test_tensorboard_and_csv_hold_every_metric_per_seed(tmp_path_factory):
+    reference = reference_run(tmp_path_factory)
+    metrics = read_metrics(reference.run_dir)
+    np.testing.assert_array_equal(metrics["update"], np.arange(1, NUM_UPDATES + 1))
+    assert metrics["loss/total"].shape == (2, NUM_UPDATES)
+    batch = reference.trainer.config.ppo.batch_size
+    for seed in (0, 1):
+        scalars = read_scalars(reference.run_dir / "tensorboard" / f"seed_{seed}")
+        for name in ("loss/total", "loss/grad_norm", "loss/approx_kl", "train/episode_return", "train/episodes"):
+            assert sorted(scalars[name]) == [update * batch for update in range(1, NUM_UPDATES + 1)], name
+            np.testing.assert_allclose([scalars[name][u * batch] for u in range(1, NUM_UPDATES + 1)], metrics[name][seed], rtol=1e-6)
+        assert set(scalars) >= {"eval/greedy_return", "eval/sampled_return", "eval/greedy_return_std"}
+        assert list(scalars["eval/greedy_return"]) == [NUM_UPDATES * batch]
+
+
+def test_resumed_logger_drops_what_came_after_the_checkpoint(tmp_path):
+    config = preset("mountaincar")
+    chunk = lambda value: {"loss/total": np.full((1, 2), value), "train/env_steps": np.ones((1, 2))}  # noqa: E731
+    logger = RunLogger(tmp_path, config)
+    logger.log_updates(chunk(1.0), first_update=1)
+    logger.log_updates(chunk(2.0), first_update=3)
+    logger.close()
+    with (tmp_path / "metrics.csv").open("a") as file:
+        file.write("0,5,3.0")  # A row cut off by a kill.
+    logger = RunLogger(tmp_path, config, resumed_from=2)
+    logger.log_updates(chunk(4.0), first_update=3)
+    logger.close()
+    metrics = read_metrics(tmp_path)
+    np.testing.assert_array_equal(metrics["update"], [1, 2, 3, 4])
+    np.testing.assert_array_equal(metrics["loss/total"], [[1.0, 1.0, 4.0, 4.0]])
+    assert not (tmp_path / "wandb").exists()
+
+
+def test_wandb_is_optional(tmp_path, monkeypatch):
+    real_import = builtins.__import__
+
+    def without_wandb(name, *args, **kwargs):
+        if name == "wandb":
+            raise ImportError("No module named 'wandb'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", without_wandb)
+    with pytest.raises(RuntimeError, match="pip install wandb"):
+        RunLogger(tmp_path, preset("mountaincar"), wandb_project="cnap_jax")
+
+
+def test_cnap_metrics_reach_tensorboard_and_csv(tmp_path, monkeypatch):
+    # An untrained executor stands in for the shipped one: the metrics, not the planning, are tested.
+    untrained = (processor_params_of(init_executor(jax.random.PRNGKey(0), 8)), {"hidden": 8})
+    monkeypatch.setattr(train, "load_executor", lambda name: untrained)
+    config = TrainConfig(
+        env="mountaincar",
+        episode_length=6,
+        agent=AgentConfig(kind="cnap", num_bins=3, hidden_size=4, embedding_size=4, transition_hidden_size=4, sampler="expand_all"),
+        ppo=PPOConfig(total_steps=2 * 2 * 8, num_envs=2, unroll_length=8, num_epochs=1, num_minibatches=2),
+        eval_episodes=2,
+    )
+    train_run(train.make_train(config), tmp_path / "run", CheckpointSettings(every=1, keep=1))
+    cnap_keys = {"loss/transition_pos", "loss/transition_neg", "train/sampler_distinct_fraction", "train/tree_child_distance"}
+    assert cnap_keys <= set(read_metrics(tmp_path / "run"))
+    scalars = read_scalars(tmp_path / "run" / "tensorboard" / "seed_0")
+    assert all(sorted(scalars[key]) == [16, 32] for key in cnap_keys)
+    assert dataclasses.asdict(config) == json.loads((tmp_path / "run" / "config.json").read_text())

@@ -1,0 +1,85 @@
+"""A tiny MountainCar run of the training CLI, shared by the checkpoint, evaluation and plot tests."""
+
+import dataclasses
+import os
+from pathlib import Path
+
+import jax
+import numpy as np
+import tyro
+
+from cnap_jax.checkpointing import restore_latest
+from cnap_jax.cli import TrainArgs, prepare_new_run, train_run
+from cnap_jax.runs import abstract_train_state
+from cnap_jax.train import Trainer, TrainState
+
+NUM_UPDATES = 30
+# 2 seeds x 30 updates of 2 envs x 16 steps, episodes of 10 steps, a checkpoint every 2 updates.
+TINY_ARGS = [
+    "--env", "mountaincar", "--seeds", "2", "--total-steps", str(NUM_UPDATES * 32), "--num-envs", "2",
+    "--unroll-length", "16", "--minibatches", "2", "--epochs", "1", "--episode-length", "10",
+    "--eval-episodes", "5", "--checkpoint-every", "2",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class ReferenceRun:
+    """The tiny run, trained uninterrupted through the CLI's training function.
+
+    Attributes:
+      run_dir: its run folder.
+      trainer: its trainer.
+      states: its final train states `[S, ...]` as training left them in memory.
+    """
+
+    run_dir: Path
+    trainer: Trainer
+    states: TrainState
+
+
+_trained: dict[str, ReferenceRun] = {}
+
+
+def reference_run(tmp_path_factory) -> ReferenceRun:
+    """The tiny run, trained once per test session."""
+    if "reference" not in _trained:
+        out = tmp_path_factory.mktemp("reference")
+        trainer, run_dir, settings = prepare_new_run(tyro.cli(TrainArgs, args=[*TINY_ARGS, "--out", str(out), "--name", "run"]))
+        states, _ = train_run(trainer, run_dir, settings)
+        _trained["reference"] = ReferenceRun(run_dir=run_dir, trainer=trainer, states=jax.device_get(states))
+    return _trained["reference"]
+
+
+def saved_steps(run_dir: Path) -> list[int]:
+    """The finished checkpoint steps of a run folder (orbax renames a step into place when it is complete)."""
+    directory = run_dir / "checkpoints"
+    return sorted(int(path.name) for path in directory.iterdir() if path.name.isdigit()) if directory.exists() else []
+
+
+def final_state(run_dir: Path):
+    return restore_latest(run_dir, abstract_train_state).state
+
+
+def assert_trees_equal(expected, actual) -> None:
+    """Bitwise equality of every leaf, naming the first that differs."""
+    expected_leaves = jax.tree_util.tree_leaves_with_path(expected)
+    actual_leaves = jax.tree.leaves(actual)
+    assert len(expected_leaves) == len(actual_leaves)
+    for (path, a), b in zip(expected_leaves, actual_leaves):
+        a, b = np.asarray(a), np.asarray(b)
+        assert a.dtype == b.dtype and a.shape == b.shape, jax.tree_util.keystr(path)
+        assert np.array_equal(a, b, equal_nan=True), f"{jax.tree_util.keystr(path)} differs"
+
+
+def xla_cache_env(cache_dir: Path) -> dict[str, str]:
+    """The environment of a subprocess that shares compiled programs with the others of a test.
+
+    The programs are the same, so the cache changes no result; it saves recompiling them in
+    every process (most of a tiny run's time on CPU).
+    """
+    return {
+        **os.environ,
+        "JAX_COMPILATION_CACHE_DIR": str(cache_dir),
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+    }
