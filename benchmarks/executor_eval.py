@@ -38,8 +38,8 @@ class EvalConfig:
     """Names of the shipped executors to evaluate."""
     graph_types: tuple[str, ...] = GRAPH_TYPES
     """Types of the held-out MDPs."""
-    states_per_cell: int = 2000
-    """States in the held-out MDPs of one table cell (so 100 MDPs of 20 states, 20 of 100)."""
+    states_per_cell: int = 5000
+    """States in the held-out MDPs of one table cell (so 250 MDPs of 20 states, 50 of 100)."""
     seed: int = 12345
     """Seed of the held-out MDPs, apart from every training seed."""
     out: Path = Path(__file__).resolve().parent / "EXECUTOR_RESULTS.md"
@@ -56,6 +56,12 @@ def machine() -> str:
         f"{jax.devices()[0].device_kind} ({cpu}, {os.cpu_count()} cores), "
         f"Python {platform.python_version()}, jax {jax.__version__}"
     )
+
+
+def action_range(manifest: dict) -> str:
+    """The training MDPs' numbers of actions: "2 to 8", or "2" when they all had 2."""
+    fewest, most = manifest["config"]["min_actions"], manifest["num_actions"]
+    return str(most) if fewest == most else f"{fewest} to {most}"
 
 
 def evaluate_cell(params, graph_type: str, num_states: int, num_actions: int, config: EvalConfig, manifest: dict):
@@ -76,6 +82,7 @@ def evaluate_cell(params, graph_type: str, num_states: int, num_actions: int, co
 
 def main(config: EvalConfig) -> None:
     started = datetime.datetime.now(datetime.timezone.utc)
+    executors = {name: restore_executor(name) for name in config.executors}
     lines = [
         "# Executor evaluation",
         "",
@@ -83,24 +90,38 @@ def main(config: EvalConfig) -> None:
         f"- Machine: {machine()}",
         f"- Command: `{shlex.join(['python', *sys.argv])}`",
         "",
-        "Held-out MDPs never seen in training (their own seed); T value-iteration steps from v_0 = 0.",
-        "MSE: mean squared error of the values at the last step (and averaged over steps 1..T).",
+        "Held-out MDPs never seen in training (their own seed), "
+        f"{config.states_per_cell} states per cell; T value-iteration steps from v_0 = 0.",
+        "MSE: mean squared error of the values at the last step T (in brackets: averaged over steps 1..T).",
         "Accuracy: share of states whose greedy policy, read from the values with the true model,",
-        "matches the greedy policy of exact value iteration at the last step T.",
-        "Teacher-forced: every step starts from the exact v_{t-1}; rolled out: from the executor's own",
+        "matches the greedy policy of exact value iteration, at the last step T.",
+        "TF (teacher-forced): every step starts from the exact v_{t-1}; rollout: from the executor's own",
         "previous prediction. Binary MDPs have exactly 2 actions, so their sizes read 20 x 2 etc.",
+        "Anchor: the authors report 96.5%-99.45% last-step policy accuracy over these sizes.",
         "",
+        "## Pretraining",
+        "",
+        "| executor | command | updates | wall time (of it training) | device | held-out TF / rollout accuracy |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
-    for name in config.executors:
-        params, manifest = restore_executor(name)
+    for name, (_, manifest) in executors.items():
+        held_out = manifest["held_out"]["metrics"]
+        lines.append(
+            f"| `{name}` | `{manifest['command']}` | {manifest['train_steps']} "
+            f"| {manifest['wall_seconds']} s ({manifest['train_seconds']} s) | {manifest['device']} "
+            f"| {100 * held_out['teacher_forced']['last_step_accuracy']:.2f}% / "
+            f"{100 * held_out['rollout']['last_step_accuracy']:.2f}% on {manifest['held_out']['graphs']} |"
+        )
+    lines.append("")
+    for name, (params, manifest) in executors.items():
         lines += [
             f"## Executor `{name}`",
             "",
             f"Trained on {manifest['graph_type']} MDPs of {manifest['num_states']} states and "
-            f"{manifest['config']['min_actions']} to {manifest['num_actions']} actions; "
-            f"T = {manifest['config']['vi_steps']} steps.",
+            f"{action_range(manifest)} actions; T = {manifest['config']['vi_steps']} steps.",
             "",
-            "| graph | states x actions | TF MSE last (mean) | TF accuracy | rollout MSE last (mean) | rollout accuracy |",
+            "| graph | states x actions | TF MSE last (mean) | TF accuracy "
+            "| rollout MSE last (mean) | rollout accuracy |",
             "| --- | --- | --- | --- | --- | --- |",
         ]
         for graph_type in config.graph_types:

@@ -175,18 +175,23 @@ def brax_steps_per_second(args: Args) -> float:
 def main(args: Args) -> None:
     device = jax.devices()[0]
     results = dataclasses.asdict(args) | {"device": device.device_kind, "jax": jax.__version__}
-    results["cnap_jax_sps"] = cnap_jax_steps_per_second(args)
-    # Measured right after cnap_jax's run, so that it is that run's peak.
-    memory = device.memory_stats() or {}
-    results["cnap_jax_peak_bytes"] = memory.get("peak_bytes_in_use")
+
+    def report(**measured):
+        # Each number is printed as soon as it is measured, so a run cut short keeps them.
+        results.update(measured)
+        print(json.dumps(measured), flush=True)
+
+    report(cnap_jax_sps=cnap_jax_steps_per_second(args))
+    # Read right after cnap_jax's run, so that it is that run's peak.
+    report(cnap_jax_peak_bytes=(device.memory_stats() or {}).get("peak_bytes_in_use"))
     if not args.skip_physics:
         steps = args.unroll_length * args.updates
-        results["physics_sps"] = physics_steps_per_second(args.env, args.num_envs, steps)
-        results["vector_env_sps"] = vector_env_steps_per_second(args.env, args.num_envs, steps)
-        results["physics_over_cnap_jax"] = results["physics_sps"] / results["cnap_jax_sps"]
+        report(physics_sps=physics_steps_per_second(args.env, args.num_envs, steps))
+        report(vector_env_sps=vector_env_steps_per_second(args.env, args.num_envs, steps))
+        report(physics_over_cnap_jax=results["physics_sps"] / results["cnap_jax_sps"])
     if not args.skip_brax:
-        results["brax_sps"] = brax_steps_per_second(args)
-        results["cnap_jax_over_brax"] = results["cnap_jax_sps"] / results["brax_sps"]
+        report(brax_sps=brax_steps_per_second(args))
+        report(cnap_jax_over_brax=results["cnap_jax_sps"] / results["brax_sps"])
     print(json.dumps(results, indent=2))
     if args.json_out:
         with open(args.json_out, "w") as file:

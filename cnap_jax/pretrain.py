@@ -292,7 +292,10 @@ def evaluate(executor_params: Any, graphs: MDPGraph, num_steps: int, tolerance: 
         sums = _evaluation_sums(executor_params, graphs, num_steps, tolerance)
     num_real_states = float(jnp.sum(graphs.node_mask))
     return {
-        mode: {metric: np.asarray(jnp.sum(per_graph, axis=0)) / num_real_states for metric, per_graph in mode_sums.items()}
+        mode: {
+            metric: np.asarray(jnp.sum(per_graph, axis=0)) / num_real_states
+            for metric, per_graph in mode_sums.items()
+        }
         for mode, mode_sums in sums.items()
     }
 

@@ -133,7 +133,8 @@ def test_save_and_load_round_trip(tmp_path):
 
 
 def test_missing_or_corrupt_executor_says_how_to_rebuild(tmp_path):
-    with pytest.raises(ExecutorLoadError, match=r"missing or corrupt.*`python -m cnap_jax\.pretrain --graph erdos_renyi "):
+    rebuild_shipped = r"`python -m cnap_jax\.pretrain --graph erdos_renyi "
+    with pytest.raises(ExecutorLoadError, match="missing or corrupt.*" + rebuild_shipped):
         load_executor("erdos_renyi", root=tmp_path)
 
     params = init_executor(jax.random.key(9), HIDDEN)
@@ -141,7 +142,8 @@ def test_missing_or_corrupt_executor_says_how_to_rebuild(tmp_path):
     manifest_path = tmp_path / "tampered" / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
     manifest_path.write_text(json.dumps({**manifest, "params_sha256": "0" * 64}))
-    with pytest.raises(ExecutorLoadError, match=r"checksum.*python -m cnap_jax\.pretrain --graph erdos_renyi\|binary --out"):
+    rebuild_other = r"`python -m cnap_jax\.pretrain --graph erdos_renyi\|binary --out "
+    with pytest.raises(ExecutorLoadError, match="checksum.*" + rebuild_other):
         load_executor("tampered", root=tmp_path)
 
     save_executor(tmp_path / "garbled", params, {"hidden": HIDDEN})

@@ -1,7 +1,6 @@
 """Executor pretraining: configuration, a short run, saved and shipped executors."""
 
 import contextlib
-import dataclasses
 import io
 
 import jax
@@ -88,13 +87,14 @@ def test_main_writes_an_executor_that_reproduces_its_metrics(pretrained):
 
 def assert_reproduces_manifest_metrics(name, root=None):
     params, manifest = restore_executor(name, root)
-    fields = {field.name for field in dataclasses.fields(PretrainConfig)}
-    config = PretrainConfig(**{key: value for key, value in manifest["config"].items() if key in fields and key != "out"})
+    config = PretrainConfig(**{**manifest["config"], "out": None})
     metrics = summarize(evaluate(params, held_out_graphs(config), config.vi_steps, config.vi_tolerance))
     for mode, expected in manifest["held_out"]["metrics"].items():
         for metric, value in expected.items():
-            # Exact on the machine that wrote it; other machines round differently.
-            np.testing.assert_allclose(metrics[mode][metric], value, rtol=0.05, atol=2e-3, err_msg=f"{mode} {metric}")
+            # Exact on the machine that wrote it; others may round differently, which
+            # may flip the greedy action of a state or two.
+            tolerance = {"atol": 0.004} if "accuracy" in metric else {"rtol": 0.05}
+            np.testing.assert_allclose(metrics[mode][metric], value, err_msg=f"{mode} {metric}", **tolerance)
 
 
 @pytest.mark.parametrize("name", SHIPPED_EXECUTORS)
