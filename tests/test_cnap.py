@@ -24,8 +24,11 @@ def make_agent(sampler="manual_gaussian", action_dim=2, num_bins=5, num_neighbou
     return CNAPAgent(network, PROCESSOR, transition_coef=1e-3, transition_hinge=1.0, transition_sigma=0.5)
 
 
-@pytest.mark.parametrize("sampler", SAMPLERS)
-@pytest.mark.parametrize("jit", [False, True])
+# Every sampler jitted; op-by-op (slow to dispatch) for one parameter-free and one learned sampler.
+@pytest.mark.parametrize(
+    "sampler, jit",
+    [(sampler, True) for sampler in SAMPLERS] + [("manual_gaussian", False), ("learned_sampling", False)],
+)
 def test_every_sampler_gives_finite_outputs(sampler, jit):
     agent = make_agent(sampler, depth=1 if sampler == "expand_all" else 2)
     params = agent.init(jax.random.PRNGKey(1), 4)

@@ -78,6 +78,7 @@ def test_wandb_is_optional(tmp_path, monkeypatch):
         RunLogger(tmp_path, preset("mountaincar"), wandb_project="cnap_jax")
 
 
+@pytest.mark.slow  # ~20 s of compiling; test_cnap checks these metrics exist in the loop.
 def test_cnap_metrics_reach_tensorboard_and_csv(tmp_path, monkeypatch):
     # An untrained executor stands in for the shipped one: the metrics, not the planning, are tested.
     untrained = (processor_params_of(init_executor(jax.random.PRNGKey(0), 8)), {"hidden": 8})
