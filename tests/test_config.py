@@ -52,3 +52,10 @@ def test_unknown_preset_and_env():
         preset("mountaincar", "slow")
     with pytest.raises(ConfigError, match="env must be one of mountaincar"):
         preset("cartpole")
+
+
+def test_config_knows_every_registered_env():
+    # config keeps its own list so that validating a config does not import MuJoCo.
+    from cnap_jax.envs import ENV_NAMES
+
+    assert set(ENVS) == set(ENV_NAMES)
