@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 
 from cnap_jax import samplers
-from cnap_jax.executor import Processor, tree_step
+from cnap_jax.executor import leaf_step, tree_step
 from cnap_jax.networks import AgentOutput, Encoder, Params, PolicyValueHeads
 
 
@@ -224,9 +224,7 @@ def execute_tree(processor_params: Any, node_latents: list[jax.Array], edge_late
             tree_step(processor_params, node_latents[l], node_latents[l + 1].reshape(-1, num_children, hidden), edge_latents[l])
             for l in range(depth)
         ]
-        leaves = Processor(hidden=hidden).apply(
-            processor_params, node_latents[-1], jnp.zeros_like(node_latents[-1]), method="_update"
-        )
+        leaves = leaf_step(processor_params, node_latents[-1])
         node_latents = parents + [leaves]
     chex.assert_shape(node_latents[0], (1, hidden))
     return node_latents[0][0]

@@ -179,6 +179,20 @@ def tree_step(processor_params: Any, parent_h: jax.Array, child_h: jax.Array, ed
     return processor.apply(processor_params, parent_h, child_h, edge_h, method=Processor.tree)
 
 
+def leaf_step(processor_params: Any, node_h: jax.Array) -> jax.Array:
+    """The processor round for nodes without incoming messages: LayerNorm(node_h + 0).
+
+    Args:
+      processor_params: ``{"params": ...}`` of a ``Processor``.
+      node_h: [..., H] latents of nodes that receive no message (a tree's leaves).
+
+    Returns:
+      [..., H] their updated latents, as the padded-graph path computes them.
+    """
+    processor = Processor(hidden=node_h.shape[-1])
+    return processor.apply(processor_params, node_h, jnp.zeros_like(node_h), method=Processor._update)
+
+
 class Executor(nn.Module):
     """Encode-process-decode network that predicts one value-iteration step."""
 
