@@ -4,7 +4,8 @@ Each environment is written once as an unbatched functional core, `_Core`, with
 `reset(key) -> (inner, obs)` and `step(inner, action) -> (inner, obs, reward, terminated)`
 and no notion of time. `VectorEnv` is the one generic wrapper around a core: it vmaps it over
 `num_envs` copies, applies the time limit, keeps truncation apart from termination, tracks
-episode returns and lengths, and replaces every finished env by a fresh random reset. All of it
+episode returns and lengths, and restarts every finished env from a random initial state drawn
+in advance (`refresh_resets` draws new ones; the trainer does so once per rollout). All of it
 is pure and jittable, so whole rollouts run inside `jax.lax.scan` on the accelerator.
 
 Environments (`ENV_NAMES`):
@@ -16,6 +17,7 @@ Typical use:
   env = make_env("hopper", num_envs=2048)
   state = jax.jit(env.reset)(jax.random.key(0))
   state = jax.jit(env.step)(state, actions)  # actions: [2048, env.action_spec.dim]
+  state = jax.jit(env.refresh_resets)(state)  # now and then: new initial states for auto-resets
 """
 
 from __future__ import annotations
@@ -104,7 +106,9 @@ class EnvState:
             none ended).
         completed_length: [B] int32, length of the episode that ended at this step (0 where
             none ended).
-        key: [B, 2] uint32, raw PRNG key of each env, split at every step for its next reset.
+        next_inner: env-specific pytree, the state an env restarts from when its episode ends.
+        next_obs: [B, O] float32, the observation of `next_inner`.
+        key: [B, 2] uint32, raw PRNG key of each env, split whenever its `next_inner` is drawn.
     """
 
     inner: Any
@@ -117,6 +121,8 @@ class EnvState:
     episode_return: jax.Array
     completed_return: jax.Array
     completed_length: jax.Array
+    next_inner: Any
+    next_obs: jax.Array
     key: jax.Array
 
 
@@ -340,12 +346,15 @@ class VectorEnv:
             key: one PRNG key, raw ([2] uint32) or typed.
 
         Returns:
-            The state of B freshly reset envs, each from its own random draw.
+            The state of B freshly reset envs, each from its own random draw, and the states
+            they restart from after their first episode, drawn apart.
         """
         if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
             key = jax.random.key_data(key)
-        carried_keys, reset_keys = _split_each(jax.random.split(key, self.num_envs))
+        env_keys, reset_keys = _split_each(jax.random.split(key, self.num_envs))
         inner, obs = self._reset_each(reset_keys)
+        carried_keys, next_keys = _split_each(env_keys)
+        next_inner, next_obs = self._reset_each(next_keys)
         zeros = jnp.zeros(self.num_envs, jnp.float32)
         no = jnp.zeros(self.num_envs, bool)
         no_steps = jnp.zeros(self.num_envs, jnp.int32)
@@ -360,8 +369,20 @@ class VectorEnv:
             episode_return=zeros,
             completed_return=zeros,
             completed_length=no_steps,
+            next_inner=next_inner,
+            next_obs=next_obs,
             key=carried_keys,
         )
+
+    def refresh_resets(self, state: EnvState) -> EnvState:
+        """Draws a new random initial state for every env to restart from when its episode ends.
+
+        Between two refreshes an env that finishes twice restarts from the same state; the
+        trainer refreshes once per rollout.
+        """
+        carried_keys, next_keys = _split_each(state.key)
+        next_inner, next_obs = self._reset_each(next_keys)
+        return state.replace(next_inner=next_inner, next_obs=next_obs, key=carried_keys)
 
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         """Steps all B envs once and resets those whose episode ended.
@@ -372,8 +393,8 @@ class VectorEnv:
 
         Returns:
             The next state. Where an episode ended, `final_obs` holds its last observation,
-            `completed_return`/`completed_length` its return and length, and `inner`/`obs` a
-            fresh random reset.
+            `completed_return`/`completed_length` its return and length, and `inner`/`obs` the
+            env's `next_inner`/`next_obs`.
         """
         spec = self.action_spec
         action = jnp.clip(jnp.asarray(action, jnp.float32), spec.low, spec.high)
@@ -386,18 +407,13 @@ class VectorEnv:
         truncated = (episode_step >= self.episode_length) & ~terminated
         done = terminated | truncated
 
-        carried_keys, reset_keys = _split_each(state.key)
-        # Fresh resets are computed only on steps where some env finished: a batched MJX reset
-        # costs up to a quarter of a step, and envs that never terminate finish together, once
-        # per episode_length steps. (Under an outer vmap the cond becomes a select: still right.)
-        next_inner, next_obs = jax.lax.cond(
-            jnp.any(done),
-            lambda: _where_done(done, self._reset_each(reset_keys), (inner, obs)),
-            lambda: (inner, obs),
-        )
+        # The initial states are drawn in advance: a batched MJX reset costs up to a quarter of
+        # a step, and a lax.cond that skipped it on steps where no env finished would become a
+        # select, computing it at every step, under the trainer's vmap over seeds.
+        restarted_inner, restarted_obs = _where_done(done, (state.next_inner, state.next_obs), (inner, obs))
         return EnvState(
-            inner=next_inner,
-            obs=next_obs,
+            inner=restarted_inner,
+            obs=restarted_obs,
             reward=reward,
             terminated=terminated,
             truncated=truncated,
@@ -406,7 +422,9 @@ class VectorEnv:
             episode_return=jnp.where(done, 0.0, episode_return),
             completed_return=jnp.where(done, episode_return, 0.0),
             completed_length=jnp.where(done, episode_step, 0),
-            key=carried_keys,
+            next_inner=state.next_inner,
+            next_obs=state.next_obs,
+            key=state.key,
         )
 
 
