@@ -14,7 +14,7 @@ from cnap_jax.discretization import bins_to_actions
 from cnap_jax.envs import VectorEnv
 from cnap_jax.networks import Agent, Params
 from cnap_jax.normalization import RunningMeanStd
-from cnap_jax.train import normalize_observations
+from cnap_jax.train import normalize_observations, vmap_seeds
 
 
 def act(
@@ -83,7 +83,7 @@ def evaluate_seeds(
 ) -> np.ndarray:
     """`evaluate` for every seed at once: params and statistics `[S, ...]`, keys `[S, 2]` -> returns `[S, E]`."""
     run = jax.jit(
-        jax.vmap(lambda p, stats, key: evaluate(agent, p, stats, key, env=env, config=config, greedy=greedy))
+        vmap_seeds(lambda p, stats, key: evaluate(agent, p, stats, key, env=env, config=config, greedy=greedy))
     )
     return np.asarray(run(params, obs_stats, keys))
 

@@ -20,7 +20,7 @@ import jax
 from cnap_jax.checkpointing import restore_latest
 from cnap_jax.config import TrainConfig
 from cnap_jax.evaluation import act
-from cnap_jax.train import TrainState, Trainer, make_train
+from cnap_jax.train import TrainState, Trainer, make_train, vmap_seeds
 
 
 def train_keys(config: TrainConfig) -> jax.Array:
@@ -41,7 +41,7 @@ def trainer_for(config: TrainConfig) -> Trainer:
 
 def abstract_train_state(config: TrainConfig) -> TrainState:
     """The shapes and dtypes of the train state of all seeds `[S, ...]`, without computing it."""
-    return jax.eval_shape(jax.vmap(trainer_for(config).init), train_keys(config))
+    return jax.eval_shape(vmap_seeds(trainer_for(config).init), train_keys(config))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,7 +6,7 @@ Each scan body is a top-level function so that a test can call it alone:
 * `minibatch_step`: one gradient step on a minibatch.
 * `train_iteration`: one rollout, GAE, then epochs x minibatches of updates.
 
-`Trainer.train(key)` scans `train_iteration`; `jax.vmap(trainer.train)(keys)` trains
+`Trainer.train(key)` scans `train_iteration`; `vmap_seeds(trainer.train)(keys)` trains
 several seeds in one compiled program.
 """
 
@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import flax.struct
 import jax
@@ -34,6 +34,23 @@ from cnap_jax.normalization import RewardScaler, RunningMeanStd
 from cnap_jax.transition_pretraining import pretrain_transition
 
 Metrics = dict[str, jax.Array]
+
+
+def vmap_seeds(fn: Callable) -> Callable:
+    """`jax.vmap(fn)` over the leading seed axis of every argument, for any number of seeds.
+
+    One seed is run unbatched and given its seed axis afterwards: XLA compiles MJX physics
+    under a batch axis of size 1 into a program 2.6x slower on CPU (14% on an H200) than the
+    same physics unbatched, while two or more seeds cost no more than as many envs.
+    """
+    batched = jax.vmap(fn)
+
+    def over_seeds(*args):
+        if {leaf.shape[0] for leaf in jax.tree.leaves(args)} != {1}:
+            return batched(*args)
+        return jax.tree.map(lambda leaf: leaf[None], fn(*jax.tree.map(lambda leaf: leaf[0], args)))
+
+    return over_seeds
 
 
 @flax.struct.dataclass
@@ -333,6 +350,8 @@ def train_iteration(
 ) -> tuple[TrainState, Metrics]:
     """One PPO iteration: a rollout of `unroll_length` steps, then epochs x minibatches."""
     ppo = config.ppo
+    # Envs that finish during this rollout restart from initial states drawn for it.
+    state = state.replace(env_state=env.refresh_resets(state.env_state))
     state, transitions = jax.lax.scan(
         functools.partial(rollout_step, agent=agent, env=env, config=config), state, None, ppo.unroll_length
     )

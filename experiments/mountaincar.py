@@ -24,7 +24,7 @@ from cnap_jax.config import preset
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds
 from cnap_jax.runs import eval_keys, train_keys
-from cnap_jax.train import make_train
+from cnap_jax.train import make_train, vmap_seeds
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -91,7 +91,7 @@ def run_variant(variant: Variant, args: Args) -> tuple[np.ndarray, float]:
     config = dataclasses.replace(config, agent=agent, num_seeds=args.seeds, seed=args.seed, eval_episodes=args.eval_episodes)
     start = time.perf_counter()
     trainer = make_train(config)
-    states, _ = jax.jit(jax.vmap(trainer.train))(train_keys(config))
+    states, _ = jax.jit(vmap_seeds(trainer.train))(train_keys(config))
     eval_env = make_env("mountaincar", args.eval_episodes)
     returns = evaluate_seeds(
         trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config, greedy=False

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cnap_jax.config import MUJOCO_ENVS, AgentConfig, PPOConfig, TrainConfig, preset
-from cnap_jax.train import make_batch, make_train, rollout_step, train_iteration
+from cnap_jax.train import make_batch, make_train, rollout_step, train_iteration, vmap_seeds
 
 
 def tiny_config(env: str = "mountaincar", **ppo_changes) -> TrainConfig:
@@ -80,6 +80,18 @@ def test_vmapped_seeds_differ_and_repeat():
     alone, _ = jax.jit(trainer.train)(jax.random.split(jax.random.PRNGKey(0), 2)[0])
     for a, b in zip(jax.tree.leaves(alone.params), first):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_vmap_seeds_equals_vmap_for_one_and_two_seeds():
+    trainer, (state, _) = trained("mountaincar")
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    one, _ = jax.jit(vmap_seeds(trainer.train))(keys[:1])
+    assert all(leaf.shape[0] == 1 for leaf in jax.tree.leaves(one))
+    for a, b in zip(jax.tree.leaves(one.params), jax.tree.leaves(state.params)):
+        np.testing.assert_allclose(a[0], b[0], rtol=1e-5, atol=1e-6)
+    two, _ = jax.jit(vmap_seeds(trainer.train))(keys)
+    for a, b in zip(jax.tree.leaves(two.params), jax.tree.leaves(state.params)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_scan_bodies_run_alone():
