@@ -9,6 +9,7 @@ observation statistics). `--resume RUN_DIR` continues a run from its newest good
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -36,10 +37,11 @@ from cnap_jax.checkpointing import (
 from cnap_jax.config import ConfigError, TrainConfig, preset, validate
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds, format_summary, summarize
+from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import paper_label, plot_learning_curves
 from cnap_jax.run_logging import RunLogger, read_metrics
 from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
-from cnap_jax.train import TrainState, Trainer
+from cnap_jax.train import TrainState, Trainer, vmap_seeds
 
 DEFAULT_KEEP_CHECKPOINTS = 3
 
@@ -96,6 +98,10 @@ class TrainArgs:
     """Updates between checkpoints; default: about 20 per run (when resuming: the run's)."""
     keep_checkpoints: int | None = None
     """Most recent checkpoints kept; default: 3 (when resuming: the run's)."""
+    devices: int = 1
+    """Local devices to train on (0: all of them); the environments or seeds are split over them, see --parallel."""
+    parallel: str = "data"
+    """With several devices: data (environments sharded, gradients reduced) or seeds (seeds placed per device)."""
     wandb: bool = False
     """Also log to Weights & Biases (needs pip install wandb)."""
     wandb_project: str = "cnap_jax"
@@ -192,8 +198,9 @@ def train_in_chunks(
     states: TrainState,
     checkpointer: RunCheckpointer,
     logger: RunLogger,
+    layout: Layout,
 ) -> tuple[TrainState, float]:
-    """Trains all seeds from their current update to the end in jitted chunks.
+    """Trains all seeds from their current update to the end in jitted chunks, laid out by `layout`.
 
     Between chunks it logs the chunk's metrics, checks losses, gradients and parameters
     for NaN and inf, reports return and steps/s, and checkpoints every
@@ -212,9 +219,11 @@ def train_in_chunks(
     every = checkpointer.settings.every
     chunk = chunk_size(num_updates, every, start)
 
-    @jax.jit
+    @functools.partial(
+        jax.jit, in_shardings=(layout.states,), out_shardings=(layout.states, layout.per_seed, layout.per_seed)
+    )
     def run_chunk(states: TrainState) -> tuple[TrainState, dict, object]:
-        states, metrics = jax.vmap(lambda state: trainer.run(state, chunk))(states)
+        states, metrics = vmap_seeds(lambda state: trainer.run(state, chunk))(states)
         # One bool per seed and leaf, fetched with the metrics: no extra transfer inside the loop.
         params_finite = jax.tree.map(
             lambda leaf: jnp.isfinite(leaf).reshape(leaf.shape[0], -1).all(axis=1), states.params
@@ -261,6 +270,8 @@ def train_run(
     settings: CheckpointSettings,
     resume: Checkpoint | None = None,
     wandb_project: str | None = None,
+    devices: int = 1,
+    parallel: str = "data",
 ) -> tuple[TrainState, dict[str, np.ndarray]]:
     """Trains a new run in `run_dir`, or continues `resume`, then evaluates it and writes the run folder.
 
@@ -270,6 +281,8 @@ def train_run(
       settings: checkpoint cadence and retention.
       resume: the checkpoint to continue from (of this run folder and configuration).
       wandb_project: also log to this Weights & Biases project.
+      devices: local devices to train on (0: all).
+      parallel: 'data' or 'seeds', see `cnap_jax.parallel`.
 
     Returns:
       The final train states of all seeds `[S, ...]`, and the evaluation returns `[S, E]` of
@@ -283,15 +296,18 @@ def train_run(
     run_dir.mkdir(parents=True, exist_ok=True)
     if resume is None:
         _write_atomically(run_dir / "config.json", json.dumps(config_to_json(config), indent=2))
+    keys = train_keys(config)
+    layout = make_layout(trainer, keys, make_mesh(devices), parallel)
     checkpointer = RunCheckpointer(run_dir, config, settings)
     logger = RunLogger(run_dir, config, None if resume is None else resume.step, wandb_project)
     try:
         if resume is None:
-            states = jax.jit(jax.vmap(trainer.init))(train_keys(config))
+            init = jax.jit(vmap_seeds(trainer.init), in_shardings=layout.per_seed, out_shardings=layout.states)
+            states = init(keys)
             checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
         else:
-            states = resume.state
-        states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger)
+            states = jax.device_put(resume.state, layout.states)
+        states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger, layout)
 
         eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
         returns = {
@@ -310,7 +326,8 @@ def train_run(
     _write_atomically(
         run_dir / "eval.json",
         json.dumps(
-            {**{mode: summarize(r) for mode, r in returns.items()}, "train_seconds": train_seconds, "jax": jax.__version__},
+            {**{mode: summarize(r) for mode, r in returns.items()}, "train_seconds": train_seconds, "jax": jax.__version__,
+             "device": jax.devices()[0].device_kind},
             indent=2,
         ),
     )
@@ -368,6 +385,7 @@ def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, 
 
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(TrainArgs, args=argv)
+    initialize_distributed()
     try:
         for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
             if value is not None and value < 1:
@@ -377,20 +395,25 @@ def main(argv: list[str] | None = None) -> int:
             trainer, run_dir, settings, resume = prepare_resume(args)
         else:
             trainer, run_dir, settings = prepare_new_run(args)
+        check_divisible(trainer, make_mesh(args.devices), args.parallel)
     except (ConfigError, CheckpointError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     config = trainer.config
     ppo = config.ppo
+    num_devices = args.devices or jax.device_count()
     print(
         f"{config.env}: agent {config.agent.kind}, {config.num_seeds} seed(s), {ppo.num_updates} updates of "
         f"{ppo.num_envs} envs x {ppo.unroll_length} steps ({ppo.num_updates * ppo.batch_size:,} steps), "
-        f"{config.agent.num_bins} bins, devices {jax.devices()}"
+        f"{config.agent.num_bins} bins, {num_devices} {jax.devices()[0].platform} device(s)"
+        + (f", {args.parallel} parallel" if num_devices > 1 else "")
     )
     if resume is not None:
         print(f"resuming {run_dir} from checkpoint {resume.step} of {ppo.num_updates} updates")
     try:
-        train_run(trainer, run_dir, settings, resume, args.wandb_project if args.wandb else None)
+        train_run(
+            trainer, run_dir, settings, resume, args.wandb_project if args.wandb else None, args.devices, args.parallel
+        )
     except NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)
         return 3

@@ -17,6 +17,7 @@ A single device is the mesh of size 1. Several hosts: call `initialize_distribut
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from typing import Any, Callable
 
@@ -25,7 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cnap_jax.config import ConfigError
-from cnap_jax.train import Metrics, Trainer, TrainState
+from cnap_jax.train import Metrics, Trainer, TrainState, vmap_seeds
 
 DEVICE_AXIS = "devices"
 MODES = ("data", "seeds")
@@ -87,6 +88,28 @@ def state_shardings(states: Any, mesh: Mesh, mode: str) -> Any:
     )
 
 
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Where the arrays of a seed-stacked training program live on a mesh."""
+
+    mesh: Mesh
+    """The devices."""
+    mode: str
+    """'data' (environments split over the devices) or 'seeds' (seeds split over them)."""
+    states: Any
+    """Shardings of the train states `[S, ...]`, one per leaf."""
+    per_seed: NamedSharding
+    """Sharding of arrays with only a leading seed axis `[S, ...]`: keys, metrics."""
+
+
+def make_layout(trainer: Trainer, keys: jax.Array, mesh: Mesh, mode: str) -> Layout:
+    """The layout of the training program that starts from the seed keys `keys [S]`."""
+    check_divisible(trainer, mesh, mode)
+    states = jax.eval_shape(vmap_seeds(trainer.init), keys)
+    per_seed = NamedSharding(mesh, PartitionSpec(DEVICE_AXIS) if mode == "seeds" else PartitionSpec())
+    return Layout(mesh=mesh, mode=mode, states=state_shardings(states, mesh, mode), per_seed=per_seed)
+
+
 def parallel_functions(
     trainer: Trainer, keys: jax.Array, mesh: Mesh, mode: str, num_updates: int
 ) -> tuple[Callable[[jax.Array], TrainState], Callable[[TrainState], tuple[TrainState, Metrics]]]:
@@ -94,18 +117,12 @@ def parallel_functions(
 
     Metrics come back replicated in `data` mode and split by seed in `seeds` mode.
     """
-    check_divisible(trainer, mesh, mode)
-    init = jax.vmap(trainer.init)
-    states = jax.eval_shape(init, keys)
-    shardings = state_shardings(states, mesh, mode)
-    seed_sharding = NamedSharding(mesh, PartitionSpec(DEVICE_AXIS) if mode == "seeds" else PartitionSpec())
-    metrics = jax.eval_shape(jax.vmap(lambda s: trainer.run(s, num_updates)), states)[1]
-    metric_shardings = jax.tree.map(lambda _: seed_sharding, metrics)
-    parallel_init = jax.jit(init, in_shardings=seed_sharding, out_shardings=shardings)
+    layout = make_layout(trainer, keys, mesh, mode)
+    parallel_init = jax.jit(vmap_seeds(trainer.init), in_shardings=layout.per_seed, out_shardings=layout.states)
     parallel_run = jax.jit(
-        jax.vmap(lambda s: trainer.run(s, num_updates)),
-        in_shardings=(shardings,),
-        out_shardings=(shardings, metric_shardings),
+        vmap_seeds(lambda s: trainer.run(s, num_updates)),
+        in_shardings=(layout.states,),
+        out_shardings=(layout.states, layout.per_seed),
         donate_argnums=0,
     )
     return parallel_init, parallel_run

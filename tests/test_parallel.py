@@ -11,19 +11,21 @@ import pytest
 SCRIPT = textwrap.dedent(
     """
     import json
+    import sys
+    import tempfile
     import jax
     import numpy as np
-    from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
+    import orbax.checkpoint as ocp
+    from cnap_jax.cli import TrainArgs, config_from_args, main
     from cnap_jax.parallel import make_mesh, parallel_functions
+    from cnap_jax.runs import train_keys
     from cnap_jax.train import make_train
 
-    config = TrainConfig(
-        env="mountaincar", episode_length=6, num_seeds=4,
-        agent=AgentConfig(num_bins=5, hidden_size=8, embedding_size=8),
-        ppo=PPOConfig(total_steps=3 * 8 * 8, num_envs=8, unroll_length=8, num_epochs=2, num_minibatches=4),
-    )
+    flags = dict(env="mountaincar", seeds=4, total_steps=3 * 8 * 8, num_envs=8, unroll_length=8, epochs=2,
+                 minibatches=4, episode_length=6, bins=5, eval_episodes=2)
+    config = config_from_args(TrainArgs(**flags))
     trainer = make_train(config)
-    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    keys = train_keys(config)
 
     def trained(devices, mode):
         init, run = parallel_functions(trainer, keys, make_mesh(devices), mode, config.ppo.num_updates)
@@ -41,11 +43,19 @@ SCRIPT = textwrap.dedent(
     sweep_vs_alone = max(
         max_difference(jax.tree.map(lambda x: x[i], sweep), alone[i]) for i in range(4)
     )
+    run_dir = tempfile.mkdtemp()
+    argv = [f"--{name.replace('_', '-')}={value}" for name, value in flags.items()]
+    sys.stdout = sys.stderr  # Only the JSON line below goes to stdout.
+    assert main(argv + ["--devices=4", f"--out={run_dir}", "--name=run"]) == 0
+    sys.stdout = sys.__stdout__
+    with ocp.StandardCheckpointer() as checkpointer:
+        cli_params = checkpointer.restore(f"{run_dir}/run/params")["params"]
     seeds_differ = max_difference(jax.tree.map(lambda x: x[0], one), jax.tree.map(lambda x: x[1], one))
     print(json.dumps({
         "devices": jax.device_count(),
         "data_1_vs_4": max_difference(one, four),
         "sweep_vs_alone": sweep_vs_alone,
+        "cli_4_vs_1": max_difference(one, cli_params),
         "seeds_differ": seeds_differ,
         "shards": [sorted(one_shards), sorted(four_shards), sorted(sweep_shards)],
         "finite_metrics": bool(np.isfinite(np.asarray(metrics["loss/total"])).all()),
@@ -72,6 +82,10 @@ def test_four_virtual_devices(results):
 def test_data_parallel_equals_one_device(results):
     assert results["data_1_vs_4"] < 1e-5
     assert results["seeds_differ"] > 1e-3  # The comparison is not between identical seeds.
+
+
+def test_cli_on_four_devices_equals_one_device(results):
+    assert results["cli_4_vs_1"] < 1e-5
 
 
 def test_seed_sweep_equals_separate_runs(results):
