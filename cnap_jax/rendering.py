@@ -140,11 +140,16 @@ def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
     imageio.mimwrite(path, list(frames), fps=fps, codec="libx264", quality=7)
 
 
-def write_frame_strip(frames: np.ndarray, path: Path, count: int = 8) -> np.ndarray:
-    """Writes `count` frames `[L, H, W, 3]` spread evenly over the episode side by side as a PNG; returns the strip."""
+def frame_strip(frames: np.ndarray, count: int = 8) -> np.ndarray:
+    """`count` frames `[L, H, W, 3]` spread evenly over the episode, side by side `[H, W', 3]`."""
     picked = frames[np.linspace(0, len(frames) - 1, count).round().astype(int)]
     # A white gap of 4 pixels tells the frames apart.
     gap = np.full((picked.shape[1], 4, picked.shape[3]), 255, np.uint8)
-    strip = np.concatenate([part for frame in picked for part in (frame, gap)][:-1], axis=1)
+    return np.concatenate([part for frame in picked for part in (frame, gap)][:-1], axis=1)
+
+
+def write_frame_strip(frames: np.ndarray, path: Path, count: int = 8) -> np.ndarray:
+    """Writes `frame_strip(frames, count)` as a PNG and returns it."""
+    strip = frame_strip(frames, count)
     matplotlib.image.imsave(path, strip)
     return strip

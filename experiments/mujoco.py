@@ -1,0 +1,288 @@
+"""MuJoCo figures of the paper (Figures 4 and 5) and the appendix's frames, ours.
+
+Every curve is one run folder of `python -m cnap_jax.train` (all seeds of a run in one
+`jax.vmap`), so that a run cut short by a device call's time limit resumes from its newest
+checkpoint when the command is repeated. The paper's regime (PPO on 1e6 env steps, 2048
+transitions per rollout, 10 epochs x 32 minibatches; N = 11, K = 10, 1 GNN step) is kept,
+except that the 2048 transitions come from `--num-envs` parallel environments of
+2048 / num-envs steps each instead of one environment's 2048 steps.
+
+  python experiments/mujoco.py train --figures 4          # Swimmer, HalfCheetah: PPO and every sampler
+  python experiments/mujoco.py train --envs humanoid --agents ppo manual_gaussian --jobs 2
+  python experiments/mujoco.py report                     # tables, curves and CSVs from the run folders
+  python experiments/mujoco.py frames                     # 8 frames of PPO and CNAP (Manual-Gaussian)
+
+`report` writes `experiments/results/mujoco.md`, `mujoco_curves.csv` (per seed and update)
+and `figure4.png` / `figure5.png`, laid out as the paper's figures: one panel per env and
+sampler, CNAP (red) against PPO (blue), and on Swimmer expand-all (green).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+EXPERIMENTS = Path(__file__).parent
+# Python puts this script's folder first on sys.path, where this file's name would shadow the
+# mujoco package for everything imported below (brax, cnap_jax.envs).
+if sys.path and Path(sys.path[0]).resolve() == EXPERIMENTS.resolve():
+    sys.path.pop(0)
+
+import numpy as np  # noqa: E402
+import tyro  # noqa: E402
+
+RESULTS = EXPERIMENTS / "results"
+FIGURES = {4: ("swimmer", "halfcheetah"), 5: ("humanoid", "humanoidstandup")}
+SAMPLERS = ("manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling")
+SAMPLER_TITLES = {
+    "manual_gaussian": "Manual-Gaussian",
+    "learned_gaussian": "Learned-Gaussian",
+    "reuse_policy": "Reuse-Policy",
+    "learned_sampling": "Learned-Sampling",
+    "expand_all": "expand-all",
+}
+ROLLOUT_TRANSITIONS = 2048
+"""The paper's transitions per PPO update (one env's 2048-step rollout there)."""
+
+
+def agents_of(env: str) -> tuple[str, ...]:
+    """'ppo' and the samplers of the paper's figure for `env` (Swimmer's 11^2 actions also expand all)."""
+    return ("ppo",) + SAMPLERS + (("expand_all",) if env == "swimmer" else ())
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Train, report or render the MuJoCo experiments."""
+
+    command: tyro.conf.Positional[Literal["train", "report", "frames"]]
+    """train: train (or resume) the runs; report: tables, curves and CSVs; frames: the appendix's frames."""
+    figures: tuple[int, ...] = (4, 5)
+    """The paper's figures whose envs are used (4: Swimmer, HalfCheetah; 5: Humanoid, HumanoidStandup)."""
+    envs: tuple[str, ...] = ()
+    """Only these envs (default: all of --figures)."""
+    agents: tuple[str, ...] = ()
+    """Only these agents: ppo and sampler names (default: all of each env's figure)."""
+    seeds: int = 5
+    """Seeds per run, trained at once under jax.vmap."""
+    num_envs: int = 32
+    """Parallel environments; each takes 2048 / num_envs steps per rollout."""
+    total_steps: int = 1_000_000
+    """Environment steps per seed."""
+    eval_episodes: int = 20
+    """Evaluation episodes per seed after training."""
+    jobs: int = 1
+    """Runs trained at once, each in its own process (on one GPU they share it)."""
+    time_limit: float | None = None
+    """Seconds after which running runs are stopped (they resume from their last checkpoint next time) and no new one starts."""
+    runs_dir: Path = EXPERIMENTS / "runs"
+    """Folder of the run folders."""
+    results_dir: Path = RESULTS
+    """Folder that receives tables, curves and frames."""
+
+
+def selected_runs(args: Args) -> list[tuple[str, str]]:
+    """(env, agent) pairs, in figure order."""
+    envs = [env for figure in args.figures for env in FIGURES[figure]]
+    unknown = set(args.envs) - set(envs)
+    if unknown:
+        raise SystemExit(f"error: --envs {sorted(unknown)} are not in figures {args.figures} ({', '.join(envs)}).")
+    return [(env, agent) for env in envs if not args.envs or env in args.envs for agent in agents_of(env)
+            if not args.agents or agent in args.agents]
+
+
+def run_name(env: str, agent: str) -> str:
+    return f"{env}-{agent}"
+
+
+def train_command(args: Args, env: str, agent: str) -> list[str] | None:
+    """The `cnap_jax.train` command line that starts or resumes a run; None when it is finished."""
+    run_dir = args.runs_dir / run_name(env, agent)
+    if (run_dir / "eval.json").exists():
+        return None
+    command = [sys.executable, "-m", "cnap_jax.train"]
+    if (run_dir / "checkpoints").exists():
+        return command + ["--resume", str(run_dir)]
+    # A run stopped before its first checkpoint left nothing to resume.
+    shutil.rmtree(run_dir, ignore_errors=True)
+    if ROLLOUT_TRANSITIONS % args.num_envs:
+        raise SystemExit(f"error: --num-envs must divide {ROLLOUT_TRANSITIONS}; got {args.num_envs}.")
+    command += [
+        "--env", env, "--preset", "paper", "--seeds", str(args.seeds), "--total-steps", str(args.total_steps),
+        "--num-envs", str(args.num_envs), "--unroll-length", str(ROLLOUT_TRANSITIONS // args.num_envs),
+        "--eval-episodes", str(args.eval_episodes), "--out", str(args.runs_dir), "--name", run_name(env, agent),
+    ]
+    if agent != "ppo":
+        command += ["--agent", "cnap", "--sampler", agent]
+    return command
+
+
+def train(args: Args) -> None:
+    """Trains every selected run that is not finished, `args.jobs` at a time."""
+    args.runs_dir.mkdir(parents=True, exist_ok=True)
+    pending = [(env, agent, command) for env, agent in selected_runs(args)
+               if (command := train_command(args, env, agent)) is not None]
+    environment = dict(os.environ)
+    if args.jobs > 1:
+        # Each process would otherwise reserve most of the GPU's memory for itself.
+        environment["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / args.jobs:.3f}"
+    deadline = None if args.time_limit is None else time.monotonic() + args.time_limit
+    running: list[tuple[str, subprocess.Popen, float]] = []
+    while pending or running:
+        out_of_time = deadline is not None and time.monotonic() > deadline
+        while pending and len(running) < args.jobs and not out_of_time:
+            env, agent, command = pending.pop(0)
+            log = (args.runs_dir / f"{run_name(env, agent)}.log").open("a")
+            print(f"start {run_name(env, agent)}: {' '.join(command)}", flush=True)
+            running.append((run_name(env, agent), subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=environment), time.monotonic()))
+        if out_of_time:
+            pending.clear()
+            for name, process, _ in running:
+                process.terminate()
+                print(f"stopping {name} at the time limit; repeat the command to resume it", flush=True)
+        for entry in list(running):
+            name, process, started = entry
+            if process.poll() is None:
+                continue
+            running.remove(entry)
+            seconds = time.monotonic() - started
+            print(f"{name}: exit {process.returncode} after {seconds:.0f} s", flush=True)
+            with (args.runs_dir / f"{name}.segments.jsonl").open("a") as segments:
+                segments.write(json.dumps({"seconds": round(seconds, 1), "exit": process.returncode}) + "\n")
+        time.sleep(1)
+
+
+def final_return(returns: np.ndarray, fraction: float = 0.1) -> np.ndarray:
+    """Per seed, the mean training return `[S]` over the last `fraction` of the updates `[S, U]` that ended episodes (NaN: none did)."""
+    last = returns[:, -max(1, int(returns.shape[1] * fraction)):]
+    ended = np.isfinite(last)
+    return np.where(ended.any(axis=1), np.where(ended, last, 0).sum(axis=1) / np.maximum(ended.sum(axis=1), 1), np.nan)
+
+
+def report(args: Args) -> None:
+    """Writes the table, the per-seed curves CSV and the figures from the run folders that exist."""
+    from matplotlib.figure import Figure
+
+    from cnap_jax.run_logging import read_metrics
+
+    args.results_dir.mkdir(parents=True, exist_ok=True)
+    curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
+    lines = ["# MuJoCo (Figures 4 and 5): ours", "",
+             "Training return: per seed, the mean episode return over the last 10% of the updates; "
+             "mean +- std over seeds. Evaluation: greedy and sampled policy after training, mean +- std "
+             "over all episodes of all seeds. Wall seconds: every process of the run (compilation, "
+             "training, checkpoints and evaluation), summed over the device calls it was spread over.", "",
+             "| env | agent | seeds | env steps | training return | eval greedy | eval sampled | wall seconds | card |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    with (args.results_dir / "mujoco_curves.csv").open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["env", "agent", "seed", "update", "env_steps", "episode_return"])
+        for env, agent in selected_runs(args):
+            run_dir = args.runs_dir / run_name(env, agent)
+            if not (run_dir / "metrics.csv").exists():
+                continue
+            metrics = read_metrics(run_dir)
+            steps, returns = metrics["train/env_steps"][0], metrics["train/episode_return"]
+            curves[env, agent] = steps, returns
+            for seed in range(returns.shape[0]):
+                for update, step, value in zip(metrics["update"], steps, returns[seed]):
+                    writer.writerow([env, agent, seed, update, int(step), f"{value:.4f}"])
+            evaluation = json.loads((run_dir / "eval.json").read_text()) if (run_dir / "eval.json").exists() else {}
+            summary = lambda mode: f"{evaluation[mode]['mean']:.1f} +- {evaluation[mode]['std']:.1f}" if mode in evaluation else "unfinished"  # noqa: E731
+            final = final_return(returns)
+            card = evaluation.get("device", "n/a")
+            segments = args.runs_dir / f"{run_name(env, agent)}.segments.jsonl"
+            wall = sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()) if segments.exists() else float("nan")
+            lines.append(
+                f"| {env} | {'PPO' if agent == 'ppo' else 'CNAP ' + SAMPLER_TITLES[agent]} | {returns.shape[0]} | "
+                f"{int(steps[-1]):,} | {final.mean():.1f} +- {final.std():.1f} | {summary('greedy')} | {summary('sampled')} | "
+                f"{wall:.0f} | {card} |"
+            )
+    (args.results_dir / "mujoco.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+    for figure_number, envs in FIGURES.items():
+        if not any((env, agent) in curves for env in envs for agent in SAMPLERS):
+            continue
+        figure = Figure(figsize=(16, 7))
+        axes = figure.subplots(len(envs), len(SAMPLERS), squeeze=False)
+        for row, env in enumerate(envs):
+            for column, sampler in enumerate(SAMPLERS):
+                axis = axes[row, column]
+                for agent, label, color in (("ppo", "PPO", "tab:blue"), (sampler, "CNAP", "tab:red"),
+                                            ("expand_all", "CNAP expand-all", "tab:green")):
+                    if (env, agent) not in curves or (agent == "expand_all" and env != "swimmer"):
+                        continue
+                    steps, returns = curves[env, agent]
+                    keep = np.isfinite(returns).any(axis=0)
+                    mean, std = np.nanmean(returns[:, keep], axis=0), np.nanstd(returns[:, keep], axis=0)
+                    axis.plot(steps[keep], mean, color=color, label=label)
+                    axis.fill_between(steps[keep], mean - std, mean + std, color=color, alpha=0.2)
+                axis.set_title(f"{env}: {SAMPLER_TITLES[sampler]}", fontsize=9)
+                axis.set_xlabel("environment steps", fontsize=8)
+                axis.grid(alpha=0.3)
+                if column == 0:
+                    axis.set_ylabel("episode return")
+                if axis.lines:
+                    axis.legend(fontsize=7)
+        figure.tight_layout()
+        figure.savefig(args.results_dir / f"figure{figure_number}.png", dpi=110)
+        print(f"wrote {args.results_dir / f'figure{figure_number}.png'}")
+
+
+def frames(args: Args) -> None:
+    """One PNG per env: 8 frames of one greedy evaluation episode of PPO (top) and CNAP Manual-Gaussian (bottom)."""
+    from cnap_jax import rendering
+
+    rendering.select_gl_backend()  # Before mujoco is imported.
+    import jax
+    from matplotlib.figure import Figure
+
+    from cnap_jax.envs import make_env
+    from cnap_jax.evaluation import record_episode
+    from cnap_jax.runs import eval_keys, load_run
+
+    args.results_dir.mkdir(parents=True, exist_ok=True)
+    for env in (env for figure in args.figures for env in FIGURES[figure] if not args.envs or env in args.envs):
+        rows = []
+        for agent, label in (("ppo", "PPO"), ("manual_gaussian", "CNAP (Manual-Gaussian)")):
+            run_dir = args.runs_dir / run_name(env, agent)
+            if not (run_dir / "checkpoints").exists():
+                continue
+            run = load_run(run_dir)
+            config = run.config
+            first_seed = jax.tree.map(lambda leaf: leaf[0], (run.state.params, run.state.obs_stats))
+            states, episode_return = record_episode(
+                run.trainer.agent, *first_seed, eval_keys(config)[0], env=make_env(env, 1, config.episode_length),
+                config=config, greedy=True,
+            )
+            episode = rendering.episode_frames(env, states)
+            title = f"{label}: seed 0 after {run.step} updates, return {episode_return:.1f} over {len(episode)} steps"
+            rows.append((title, rendering.frame_strip(episode)))
+        if not rows:
+            continue
+        figure = Figure(figsize=(16, 2.3 * len(rows)))
+        for index, (title, strip) in enumerate(rows):
+            axis = figure.add_subplot(len(rows), 1, index + 1)
+            axis.imshow(strip)
+            axis.set_title(title, fontsize=10)
+            axis.axis("off")
+        figure.tight_layout()
+        path = args.results_dir / f"frames_{env}.png"
+        figure.savefig(path, dpi=100)
+        print(f"wrote {path}")
+
+
+def main(args: Args) -> None:
+    {"train": train, "report": report, "frames": frames}[args.command](args)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
