@@ -381,6 +381,18 @@ def train_iteration(
     return new_state, metrics
 
 
+PRETRAINED_MODULES = ("encoder", "transition")
+"""The CNAP modules that the random-episode pre-training trains."""
+
+
+@flax.struct.dataclass
+class PretrainedTransition:
+    """CNAP's encoder and transition after pre-training on random episodes, and those episodes' observation statistics."""
+
+    modules: dict[str, Params]
+    obs_stats: RunningMeanStd
+
+
 @dataclasses.dataclass(frozen=True)
 class Trainer:
     """A compiled-once training program for one configuration.
@@ -397,15 +409,32 @@ class Trainer:
     pretrain_env: VectorEnv | None = None
     """`agent.pretrain_episodes` envs for CNAP's transition pre-training, if it is on."""
 
-    def init(self, key: jax.Array) -> TrainState:
-        params_key, env_key, run_key, pretrain_key = jax.random.split(key, 4)
+    def pretrained(self, key: jax.Array) -> PretrainedTransition:
+        """What `init(key)` pre-trains on random episodes (needs `agent.pretrain_episodes > 0`).
+
+        It depends only on the env, the bins, the encoder's and transition's sizes and the
+        pre-training settings, so one result serves every variant that shares those (other
+        executors, samplers or GNN steps): `init(key, other.pretrained(key))` equals `init(key)`.
+        """
+        if self.pretrain_env is None:
+            raise ConfigError("pretrained() needs CNAP with agent.pretrain_episodes > 0.")
+        params_key, _, _, pretrain_key = jax.random.split(key, 4)
+        params = self.agent.init(params_key, self.env.observation_size)
+        params, obs_stats = pretrain_transition(self.agent, params, pretrain_key, env=self.pretrain_env, config=self.config)
+        return PretrainedTransition(
+            modules={name: params["params"][name] for name in PRETRAINED_MODULES}, obs_stats=obs_stats
+        )
+
+    def init(self, key: jax.Array, pretrained: PretrainedTransition | None = None) -> TrainState:
+        """The train state before the first update; `pretrained` skips the pre-training, see `pretrained`."""
+        params_key, env_key, run_key, _ = jax.random.split(key, 4)
         params = self.agent.init(params_key, self.env.observation_size)
         env_state = self.env.reset(env_key)
         obs_stats = RunningMeanStd.create((self.env.observation_size,))
         if self.pretrain_env is not None:
-            params, obs_stats = pretrain_transition(
-                self.agent, params, pretrain_key, env=self.pretrain_env, config=self.config
-            )
+            pretrained = pretrained if pretrained is not None else self.pretrained(key)
+            params = {**params, "params": {**params["params"], **pretrained.modules}}
+            obs_stats = pretrained.obs_stats
         if self.config.normalization.observations:
             obs_stats = obs_stats.update(env_state.obs)
         return TrainState(
@@ -425,8 +454,8 @@ class Trainer:
         )
         return jax.lax.scan(iteration, state, None, num_updates)
 
-    def train(self, key: jax.Array) -> tuple[TrainState, Metrics]:
-        return self.run(self.init(key), self.config.ppo.num_updates)
+    def train(self, key: jax.Array, pretrained: PretrainedTransition | None = None) -> tuple[TrainState, Metrics]:
+        return self.run(self.init(key, pretrained), self.config.ppo.num_updates)
 
 
 def make_train(config: TrainConfig) -> Trainer:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import os
 import time
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from cnap_jax.config import preset
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds
 from cnap_jax.runs import eval_keys, train_keys
-from cnap_jax.train import make_train, vmap_seeds
+from cnap_jax.train import PretrainedTransition, make_train, vmap_seeds
 
 RESULTS = Path(__file__).parent / "results"
 
@@ -78,8 +79,16 @@ class Args:
     """Base seed."""
 
 
-def run_variant(variant: Variant, args: Args) -> tuple[np.ndarray, float]:
-    """Per-seed evaluation returns `[S, E]` (sampled policy) and the wall time in seconds."""
+def run_variant(
+    variant: Variant, args: Args, pretrained: dict[int, PretrainedTransition]
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Per-seed evaluation returns `[S, E]` (sampled policy), the mean episode return of
+    each training rollout `[S, 20]`, and the wall time in seconds.
+
+    CNAP's pre-training on random episodes depends on the bins alone among the ablated
+    settings (`Trainer.pretrained`), so it runs once per bin count, for all seeds, and is
+    kept in `pretrained`; its time counts to the first row that needs it.
+    """
     config = preset("mountaincar", "paper")
     agent = dataclasses.replace(
         config.agent,
@@ -91,12 +100,17 @@ def run_variant(variant: Variant, args: Args) -> tuple[np.ndarray, float]:
     config = dataclasses.replace(config, agent=agent, num_seeds=args.seeds, seed=args.seed, eval_episodes=args.eval_episodes)
     start = time.perf_counter()
     trainer = make_train(config)
-    states, _ = jax.jit(vmap_seeds(trainer.train))(train_keys(config))
+    keys = train_keys(config)
+    if agent.kind == "cnap" and variant.bins not in pretrained:
+        pretrained[variant.bins] = jax.jit(vmap_seeds(trainer.pretrained))(keys)
+    shared = pretrained.get(variant.bins) if agent.kind == "cnap" else None
+    states, metrics = jax.jit(vmap_seeds(trainer.train))(keys, shared)
+    training_returns = np.asarray(metrics["train/episode_return"])
     eval_env = make_env("mountaincar", args.eval_episodes)
     returns = evaluate_seeds(
         trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config, greedy=False
     )
-    return returns, time.perf_counter() - start
+    return returns, training_returns, time.perf_counter() - start
 
 
 def main(args: Args) -> None:
@@ -105,28 +119,40 @@ def main(args: Args) -> None:
     lines = [f"# MountainCarContinuous-v0: ours beside the paper's", "",
              f"{args.seeds} seeds x {args.eval_episodes} evaluation episodes per row, sampled policy; "
              f"mean +- std over all episodes of all seeds (the std of the per-seed means in brackets). "
+             f"A seed is solved when its mean evaluation return is positive (the goal's +100 outweighs the action cost); "
+             f"'reaching the goal in training' counts the seeds with a training rollout of positive mean return; "
+             f"'training episodes' is the other reading of the paper's protocol: the mean return of the 100 training "
+             f"episodes (the mean of the 20 rollouts' mean episode returns), mean +- std over seeds. "
              f"Device: {device}. Command: `python experiments/mountaincar.py --tables {' '.join(map(str, args.tables))}`.", ""]
-    done: dict[Variant, tuple[np.ndarray, float]] = {}
+    done: dict[Variant, tuple[np.ndarray, np.ndarray, float]] = {}
+    pretrained: dict[int, PretrainedTransition] = {}
+    start = time.perf_counter()
     with (RESULTS / "mountaincar_per_seed.csv").open("w", newline="") as file:
         writer = csv.writer(file)
-        writer.writerow(["agent", "bins", "gnn_steps", "seed", "mean_return"])
+        writer.writerow(["agent", "bins", "gnn_steps", "seed", "mean_return", "mean_training_return", "training_rollouts_reaching_goal"])
         for table in args.tables:
             title, variants = TABLES[table]
             table_start = time.perf_counter()
-            lines += [f"## {title}", "", "| model | bins | GNN steps | ours | paper | seconds |", "|---|---|---|---|---|---|"]
+            lines += [f"## {title}", "", "| model | bins | GNN steps | ours | paper | seeds solved | seeds reaching the goal in training | ours, training episodes | seconds |", "|---|---|---|---|---|---|---|---|---|"]
             for variant in variants:
                 if variant not in done:
-                    done[variant] = run_variant(variant, args)
-                    for seed, value in enumerate(done[variant][0].mean(axis=1)):
-                        writer.writerow([variant.agent, variant.bins, variant.gnn_steps, seed, f"{value:.4f}"])
+                    done[variant] = run_variant(variant, args, pretrained)
+                    returns, training_returns, _ = done[variant]
+                    for seed, (value, training) in enumerate(zip(returns.mean(axis=1), training_returns)):
+                        writer.writerow([variant.agent, variant.bins, variant.gnn_steps, seed, f"{value:.4f}",
+                                         f"{np.nanmean(training):.4f}", int((training > 0).sum())])
                     file.flush()
-                returns, seconds = done[variant]
+                returns, training_returns, seconds = done[variant]
+                training_means = np.nanmean(training_returns, axis=1)
                 paper = PAPER.get(variant)
                 paper_text = f"{paper[0]:.2f} +- {paper[1]:.2f}" if paper else "n/a"
                 ours = f"{returns.mean():.2f} +- {returns.std():.2f} ({returns.mean(axis=1).std():.2f})"
-                lines.append(f"| {variant.label} | {variant.bins} | {variant.gnn_steps} | {ours} | {paper_text} | {seconds:.0f} |")
+                lines.append(f"| {variant.label} | {variant.bins} | {variant.gnn_steps} | {ours} | {paper_text} | "
+                             f"{(returns.mean(axis=1) > 0).sum()}/{len(returns)} | {(training_returns > 0).any(axis=1).sum()}/{len(returns)} | "
+                             f"{training_means.mean():.2f} +- {training_means.std():.2f} | {seconds:.0f} |")
                 print(lines[-1], flush=True)
             lines += ["", f"Table wall time: {time.perf_counter() - table_start:.0f} s (rows shared with earlier tables are not re-run).", ""]
+    lines.append(f"All tables: {time.perf_counter() - start:.0f} s on {device}, {jax.device_count()} device(s), {os.cpu_count()} CPU cores.")
     (RESULTS / "mountaincar.md").write_text("\n".join(lines) + "\n")
 
 

@@ -206,6 +206,19 @@ def test_transition_pretraining_runs_in_init():
     assert np.asarray(state.obs_stats.count) > 3 * 6
 
 
+def test_pretraining_serves_variants_with_other_executor_sampler_and_depth():
+    pretraining = dict(pretrain_episodes=3, pretrain_epochs=2, pretrain_minibatch_size=4)
+    mine = make_train(cnap_config("expand_all", executor="binary", gnn_steps=2, **pretraining))
+    other = make_train(cnap_config("manual_gaussian", executor="erdos_renyi", **pretraining))
+    key = jax.random.PRNGKey(1)
+    alone = jax.jit(mine.init)(key)
+    shared = jax.jit(mine.init)(key, jax.jit(other.pretrained)(key))
+    for a, b in zip(jax.tree.leaves((alone.params, alone.obs_stats)), jax.tree.leaves((shared.params, shared.obs_stats))):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    with pytest.raises(ConfigError, match="pretrain_episodes"):
+        make_train(cnap_config()).pretrained(key)
+
+
 def test_expand_all_over_the_limit_is_refused():
     with pytest.raises(ConfigError, match="expand_all_limit"):
         make_train(cnap_config("expand_all", num_bins=11, expand_all_limit=10))
