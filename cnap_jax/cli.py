@@ -99,7 +99,7 @@ class TrainArgs:
     keep_checkpoints: int | None = None
     """Most recent checkpoints kept; default: 3 (when resuming: the run's)."""
     devices: int = 1
-    """Local devices to train on (0: all of them); the environments or seeds are split over them, see --parallel."""
+    """Devices to train on (0: all of them, on every host of a multi-host run); the environments or seeds are split over them, see --parallel."""
     parallel: str = "data"
     """With several devices: data (environments sharded, gradients reduced) or seeds (seeds placed per device)."""
     wandb: bool = False
