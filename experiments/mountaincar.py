@@ -17,6 +17,8 @@ import os
 import time
 from pathlib import Path
 
+import script_path  # noqa: F401  (first: experiments/mujoco.py would shadow the mujoco package)
+
 import jax
 import numpy as np
 import tyro

@@ -30,15 +30,12 @@ import time
 from pathlib import Path
 from typing import Literal
 
+import script_path  # noqa: F401  (first: this file's name would shadow the mujoco package)
+
+import numpy as np
+import tyro
+
 EXPERIMENTS = Path(__file__).parent
-# Python puts this script's folder first on sys.path, where this file's name would shadow the
-# mujoco package for everything imported below (brax, cnap_jax.envs).
-if sys.path and Path(sys.path[0]).resolve() == EXPERIMENTS.resolve():
-    sys.path.pop(0)
-
-import numpy as np  # noqa: E402
-import tyro  # noqa: E402
-
 RESULTS = EXPERIMENTS / "results"
 FIGURES = {4: ("swimmer", "halfcheetah"), 5: ("humanoid", "humanoidstandup")}
 SAMPLERS = ("manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling")
