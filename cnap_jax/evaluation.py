@@ -26,17 +26,18 @@ def act(
     *,
     env: VectorEnv,
     config: TrainConfig,
-    greedy: bool,
+    greedy: bool | jax.Array,
 ) -> jax.Array:
-    """Continuous actions `[B, D]` for raw observations `[B, O]`."""
+    """Continuous actions `[B, D]` for raw observations `[B, O]`; `greedy` may be traced."""
     agent_key, sample_key = jax.random.split(key)
     obs = normalize_observations(obs_stats, obs, config.normalization)
     batch = obs.shape[0]
     output = jax.vmap(agent.apply, in_axes=(None, 0, 0))(params, obs, jax.random.split(agent_key, batch))
-    if greedy:
-        bins = jax.vmap(distributions.mode)(output.logits)
-    else:
-        bins = jax.vmap(distributions.sample)(jax.random.split(sample_key, batch), output.logits)
+    bins = jnp.where(
+        greedy,
+        jax.vmap(distributions.mode)(output.logits),
+        jax.vmap(distributions.sample)(jax.random.split(sample_key, batch), output.logits),
+    )
     return bins_to_actions(bins, env.action_spec.low, env.action_spec.high, config.agent.num_bins)
 
 
@@ -48,7 +49,7 @@ def evaluate(
     *,
     env: VectorEnv,
     config: TrainConfig,
-    greedy: bool,
+    greedy: bool | jax.Array,
 ) -> jax.Array:
     """Undiscounted returns `[env.num_envs]` of the first episode of each env.
 
@@ -86,6 +87,30 @@ def evaluate_seeds(
         vmap_seeds(lambda p, stats, key: evaluate(agent, p, stats, key, env=env, config=config, greedy=greedy))
     )
     return np.asarray(run(params, obs_stats, keys))
+
+
+def evaluate_modes(
+    agent: Agent,
+    params: Params,
+    obs_stats: RunningMeanStd,
+    keys: jax.Array,
+    *,
+    env: VectorEnv,
+    config: TrainConfig,
+) -> dict[str, np.ndarray]:
+    """`evaluate_seeds` greedy and sampled, in one compiled program: mode -> returns `[S, E]`.
+
+    Each mode gets the same keys as `evaluate_seeds` gives it alone.
+    """
+    modes = {"greedy": True, "sampled": False}
+
+    def both(p, stats, key):
+        return jax.vmap(
+            lambda greedy: evaluate(agent, p, stats, key, env=env, config=config, greedy=greedy)
+        )(jnp.array(list(modes.values())))
+
+    returns = np.asarray(jax.jit(vmap_seeds(both))(params, obs_stats, keys))
+    return {mode: returns[:, index] for index, mode in enumerate(modes)}
 
 
 def summarize(returns: np.ndarray) -> dict[str, float]:
