@@ -36,7 +36,7 @@ from cnap_jax.checkpointing import (
 )
 from cnap_jax.config import ConfigError, TrainConfig, preset, validate
 from cnap_jax.envs import make_env
-from cnap_jax.evaluation import evaluate_modes, format_summary, summarize
+from cnap_jax.evaluation import evaluate_seeds, format_summary, summarize
 from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import paper_label, plot_learning_curves
 from cnap_jax.run_logging import RunLogger, read_metrics
@@ -310,7 +310,7 @@ def train_run(
         states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger, layout)
 
         eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
-        returns = evaluate_modes(
+        returns = evaluate_seeds(
             trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config
         )
         for mode, mode_returns in returns.items():

@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
     env = make_env(config.env, args.episodes, config.episode_length)
     keys = eval_keys(config)
     returns = evaluate_seeds(
-        agent, run.state.params, run.state.obs_stats, keys, env=env, config=config, greedy=not args.sampled
-    )
+        agent, run.state.params, run.state.obs_stats, keys, env=env, config=config, modes=(mode,)
+    )[mode]
     print(format_summary(mode, returns))
 
     if args.video is None and args.frames is None:

@@ -72,6 +72,10 @@ def evaluate(
     return returns
 
 
+MODES = {"greedy": True, "sampled": False}
+"""Evaluation modes: each dimension's most likely bin, or bins sampled from the policy."""
+
+
 def evaluate_seeds(
     agent: Agent,
     params: Params,
@@ -80,36 +84,24 @@ def evaluate_seeds(
     *,
     env: VectorEnv,
     config: TrainConfig,
-    greedy: bool,
-) -> np.ndarray:
-    """`evaluate` for every seed at once: params and statistics `[S, ...]`, keys `[S, 2]` -> returns `[S, E]`."""
-    run = jax.jit(
-        vmap_seeds(lambda p, stats, key: evaluate(agent, p, stats, key, env=env, config=config, greedy=greedy))
-    )
-    return np.asarray(run(params, obs_stats, keys))
-
-
-def evaluate_modes(
-    agent: Agent,
-    params: Params,
-    obs_stats: RunningMeanStd,
-    keys: jax.Array,
-    *,
-    env: VectorEnv,
-    config: TrainConfig,
+    modes: tuple[str, ...] = tuple(MODES),
 ) -> dict[str, np.ndarray]:
-    """`evaluate_seeds` greedy and sampled, in one compiled program: mode -> returns `[S, E]`.
+    """`evaluate` for every seed and mode in one compiled program.
 
-    Each mode gets the same keys as `evaluate_seeds` gives it alone.
+    Args:
+      params, obs_stats: of every seed `[S, ...]`.
+      keys: one evaluation key per seed `[S, 2]`; every mode uses the same ones.
+      modes: names from `MODES`.
+
+    Returns:
+      mode -> undiscounted returns `[S, E]`.
     """
-    modes = {"greedy": True, "sampled": False}
+    greedy = jnp.array([MODES[mode] for mode in modes])
 
-    def both(p, stats, key):
-        return jax.vmap(
-            lambda greedy: evaluate(agent, p, stats, key, env=env, config=config, greedy=greedy)
-        )(jnp.array(list(modes.values())))
+    def all_modes(p, stats, key):
+        return vmap_seeds(lambda g: evaluate(agent, p, stats, key, env=env, config=config, greedy=g))(greedy)
 
-    returns = np.asarray(jax.jit(vmap_seeds(both))(params, obs_stats, keys))
+    returns = np.asarray(jax.jit(vmap_seeds(all_modes))(params, obs_stats, keys))
     return {mode: returns[:, index] for index, mode in enumerate(modes)}
 
 

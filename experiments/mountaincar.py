@@ -110,8 +110,8 @@ def run_variant(
     training_returns = np.asarray(metrics["train/episode_return"])
     eval_env = make_env("mountaincar", args.eval_episodes)
     returns = evaluate_seeds(
-        trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config, greedy=False
-    )
+        trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config, modes=("sampled",)
+    )["sampled"]
     return returns, training_returns, time.perf_counter() - start
 
 
