@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import os
+import json
 import time
 from pathlib import Path
 
@@ -79,6 +79,8 @@ class Args:
     """Evaluation episodes per seed."""
     seed: int = 0
     """Base seed."""
+    max_tree_leaves: int | None = None
+    """Skip CNAP variants whose expand-all tree has more leaves (bins^steps) than this; None runs all."""
 
 
 def run_variant(
@@ -115,47 +117,112 @@ def run_variant(
     return returns, training_returns, time.perf_counter() - start
 
 
-def main(args: Args) -> None:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    device = jax.devices()[0].device_kind
-    lines = [f"# MountainCarContinuous-v0: ours beside the paper's", "",
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One variant's measured result, as stored in `mountaincar_rows.json`."""
+
+    mean: float
+    """Mean evaluation return over all episodes of all seeds."""
+    std: float
+    """Its std over all episodes of all seeds."""
+    seed_means: list[float]
+    """Per seed, the mean evaluation return."""
+    training_means: list[float]
+    """Per seed, the mean of the 20 training rollouts' mean episode returns."""
+    training_goal_rollouts: list[int]
+    """Per seed, the training rollouts whose mean episode return was positive."""
+    seconds: float
+    """Wall time of the row: compilation, its share of pre-training, training, evaluation."""
+    device: str
+    """Where it ran."""
+
+
+def measure(variant: Variant, args: Args, pretrained: dict[int, PretrainedTransition]) -> Row:
+    returns, training_returns, seconds = run_variant(variant, args, pretrained)
+    return Row(
+        mean=float(returns.mean()),
+        std=float(returns.std()),
+        seed_means=returns.mean(axis=1).tolist(),
+        training_means=np.nanmean(training_returns, axis=1).tolist(),
+        training_goal_rollouts=(training_returns > 0).sum(axis=1).tolist(),
+        seconds=seconds,
+        device=jax.devices()[0].device_kind,
+    )
+
+
+def row_key(variant: Variant) -> str:
+    return f"{variant.agent}/{variant.bins}/{variant.gnn_steps}"
+
+
+def tree_leaves(variant: Variant) -> int:
+    """Leaves of the expand-all tree on MountainCar's one action dimension (0 for PPO)."""
+    return 0 if variant.agent == "ppo" else variant.bins**variant.gnn_steps
+
+
+def write_results(rows: dict[str, Row], args: Args) -> None:
+    """`mountaincar.md` and `mountaincar_per_seed.csv` from the measured rows; unmeasured ones say so."""
+    lines = ["# MountainCarContinuous-v0: ours beside the paper's", "",
              f"{args.seeds} seeds x {args.eval_episodes} evaluation episodes per row, sampled policy; "
-             f"mean +- std over all episodes of all seeds (the std of the per-seed means in brackets). "
-             f"A seed is solved when its mean evaluation return is positive (the goal's +100 outweighs the action cost); "
-             f"'reaching the goal in training' counts the seeds with a training rollout of positive mean return; "
-             f"'training episodes' is the other reading of the paper's protocol: the mean return of the 100 training "
-             f"episodes (the mean of the 20 rollouts' mean episode returns), mean +- std over seeds. "
-             f"Device: {device}. Command: `python experiments/mountaincar.py --tables {' '.join(map(str, args.tables))}`.", ""]
-    done: dict[Variant, tuple[np.ndarray, np.ndarray, float]] = {}
-    pretrained: dict[int, PretrainedTransition] = {}
-    start = time.perf_counter()
+             "mean +- std over all episodes of all seeds (the std of the per-seed means in brackets). "
+             "A seed is solved when its mean evaluation return is positive (the goal's +100 outweighs the action cost); "
+             "'reaching the goal in training' counts the seeds with a training rollout of positive mean return; "
+             "'training episodes' is the other reading of the paper's protocol: the mean return of the 100 training "
+             "episodes (the mean of the 20 rollouts' mean episode returns), mean +- std over seeds. "
+             "Seconds: the row's wall time (compilation, training, evaluation; the transition pre-training, shared by "
+             "all CNAP rows with the same bins, counts to the first of them). Command: `python experiments/mountaincar.py`; "
+             "it keeps each measured row in `mountaincar_rows.json` and measures only the missing ones.", ""]
+    for table, (title, variants) in TABLES.items():
+        lines += [f"## {title}", "", "| model | bins | GNN steps | ours | paper | seeds solved | seeds reaching the goal in training | "
+                  "ours, training episodes | seconds | device |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for variant in variants:
+            paper = PAPER.get(variant)
+            paper_text = f"{paper[0]:.2f} +- {paper[1]:.2f}" if paper else "n/a"
+            row = rows.get(row_key(variant))
+            if row is None:
+                lines.append(f"| {variant.label} | {variant.bins} | {variant.gnn_steps} | not run | {paper_text} | | | | | |")
+                continue
+            seeds, training = np.asarray(row.seed_means), np.asarray(row.training_means)
+            lines.append(
+                f"| {variant.label} | {variant.bins} | {variant.gnn_steps} | {row.mean:.2f} +- {row.std:.2f} ({seeds.std():.2f}) | "
+                f"{paper_text} | {(seeds > 0).sum()}/{len(seeds)} | {(np.asarray(row.training_goal_rollouts) > 0).sum()}/{len(seeds)} | "
+                f"{training.mean():.2f} +- {training.std():.2f} | {row.seconds:.0f} | {row.device} |"
+            )
+        lines.append("")
+    (RESULTS / "mountaincar.md").write_text("\n".join(lines))
     with (RESULTS / "mountaincar_per_seed.csv").open("w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["agent", "bins", "gnn_steps", "seed", "mean_return", "mean_training_return", "training_rollouts_reaching_goal"])
-        for table in args.tables:
-            title, variants = TABLES[table]
-            table_start = time.perf_counter()
-            lines += [f"## {title}", "", "| model | bins | GNN steps | ours | paper | seeds solved | seeds reaching the goal in training | ours, training episodes | seconds |", "|---|---|---|---|---|---|---|---|---|"]
-            for variant in variants:
-                if variant not in done:
-                    done[variant] = run_variant(variant, args, pretrained)
-                    returns, training_returns, _ = done[variant]
-                    for seed, (value, training) in enumerate(zip(returns.mean(axis=1), training_returns)):
-                        writer.writerow([variant.agent, variant.bins, variant.gnn_steps, seed, f"{value:.4f}",
-                                         f"{np.nanmean(training):.4f}", int((training > 0).sum())])
-                    file.flush()
-                returns, training_returns, seconds = done[variant]
-                training_means = np.nanmean(training_returns, axis=1)
-                paper = PAPER.get(variant)
-                paper_text = f"{paper[0]:.2f} +- {paper[1]:.2f}" if paper else "n/a"
-                ours = f"{returns.mean():.2f} +- {returns.std():.2f} ({returns.mean(axis=1).std():.2f})"
-                lines.append(f"| {variant.label} | {variant.bins} | {variant.gnn_steps} | {ours} | {paper_text} | "
-                             f"{(returns.mean(axis=1) > 0).sum()}/{len(returns)} | {(training_returns > 0).any(axis=1).sum()}/{len(returns)} | "
-                             f"{training_means.mean():.2f} +- {training_means.std():.2f} | {seconds:.0f} |")
-                print(lines[-1], flush=True)
-            lines += ["", f"Table wall time: {time.perf_counter() - table_start:.0f} s (rows shared with earlier tables are not re-run).", ""]
-    lines.append(f"All tables: {time.perf_counter() - start:.0f} s on {device}, {jax.device_count()} device(s), {os.cpu_count()} CPU cores.")
-    (RESULTS / "mountaincar.md").write_text("\n".join(lines) + "\n")
+        for key, row in rows.items():
+            agent, bins, gnn_steps = key.split("/")
+            for seed, values in enumerate(zip(row.seed_means, row.training_means, row.training_goal_rollouts)):
+                writer.writerow([agent, bins, gnn_steps, seed, f"{values[0]:.4f}", f"{values[1]:.4f}", values[2]])
+
+
+def main(args: Args) -> None:
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    store = RESULTS / "mountaincar_rows.json"
+    settings = {"seeds": args.seeds, "eval_episodes": args.eval_episodes, "seed": args.seed}
+    saved = json.loads(store.read_text()) if store.exists() else {"settings": settings, "rows": {}}
+    if saved["settings"] != settings:
+        raise SystemExit(f"error: {store} holds rows measured with {saved['settings']}, not {settings}; move it away first.")
+    rows = {key: Row(**row) for key, row in saved["rows"].items()}
+    pretrained: dict[int, PretrainedTransition] = {}
+    start = time.perf_counter()
+    for table in args.tables:
+        for variant in TABLES[table][1]:
+            key = row_key(variant)
+            if key in rows:
+                continue
+            if args.max_tree_leaves is not None and tree_leaves(variant) > args.max_tree_leaves:
+                print(f"skipped {key}: {tree_leaves(variant)} tree leaves > --max-tree-leaves {args.max_tree_leaves}", flush=True)
+                continue
+            rows[key] = measure(variant, args, pretrained)
+            saved["rows"] = {k: dataclasses.asdict(v) for k, v in rows.items()}
+            store.write_text(json.dumps(saved, indent=1))
+            write_results(rows, args)
+            print(f"{key}: {rows[key].mean:.2f} +- {rows[key].std:.2f}, {rows[key].seconds:.0f} s", flush=True)
+    write_results(rows, args)
+    print(f"done in {time.perf_counter() - start:.0f} s; {len(rows)} rows measured; {RESULTS / 'mountaincar.md'}")
 
 
 if __name__ == "__main__":
