@@ -281,7 +281,7 @@ def train_run(
       settings: checkpoint cadence and retention.
       resume: the checkpoint to continue from (of this run folder and configuration).
       wandb_project: also log to this Weights & Biases project.
-      devices: local devices to train on (0: all).
+      devices: devices to train on (0: all).
       parallel: 'data' or 'seeds', see `cnap_jax.parallel`.
 
     Returns:

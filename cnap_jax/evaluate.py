@@ -17,13 +17,12 @@ import dataclasses  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-import jax  # noqa: E402
 import tyro  # noqa: E402
 
 from cnap_jax.checkpointing import CheckpointError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
-from cnap_jax.evaluation import evaluate_seeds, format_summary, record_episode  # noqa: E402
-from cnap_jax.runs import eval_keys, load_run  # noqa: E402
+from cnap_jax.evaluation import evaluate_seeds, format_summary  # noqa: E402
+from cnap_jax.runs import eval_keys, load_run, record_first_seed_episode  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,10 +69,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.video is None and args.frames is None:
         return 0
-    first_seed = jax.tree.map(lambda leaf: leaf[0], (run.state.params, run.state.obs_stats))
-    states, episode_return = record_episode(
-        agent, *first_seed, keys[0], env=make_env(config.env, 1, config.episode_length), config=config, greedy=not args.sampled
-    )
+    states, episode_return = record_first_seed_episode(run, greedy=not args.sampled)
     try:
         frames = rendering.episode_frames(config.env, states, args.width, args.height)
         print(f"recorded one {mode} episode of seed 0: {len(frames)} frames, return {episode_return:.2f}")

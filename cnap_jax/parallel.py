@@ -92,10 +92,6 @@ def state_shardings(states: Any, mesh: Mesh, mode: str) -> Any:
 class Layout:
     """Where the arrays of a seed-stacked training program live on a mesh."""
 
-    mesh: Mesh
-    """The devices."""
-    mode: str
-    """'data' (environments split over the devices) or 'seeds' (seeds split over them)."""
     states: Any
     """Shardings of the train states `[S, ...]`, one per leaf."""
     per_seed: NamedSharding
@@ -107,7 +103,7 @@ def make_layout(trainer: Trainer, keys: jax.Array, mesh: Mesh, mode: str) -> Lay
     check_divisible(trainer, mesh, mode)
     states = jax.eval_shape(vmap_seeds(trainer.init), keys)
     per_seed = NamedSharding(mesh, PartitionSpec(DEVICE_AXIS) if mode == "seeds" else PartitionSpec())
-    return Layout(mesh=mesh, mode=mode, states=state_shardings(states, mesh, mode), per_seed=per_seed)
+    return Layout(states=state_shardings(states, mesh, mode), per_seed=per_seed)
 
 
 def parallel_functions(

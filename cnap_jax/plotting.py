@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 # The object API draws without pyplot's global backend, so that plotting in a notebook or a
@@ -25,12 +26,7 @@ def plot_learning_curves(
     figure = Figure(figsize=(5, 3.5))
     axis = figure.subplots()
     for label, (steps, returns) in curves.items():
-        returns = np.atleast_2d(returns)
-        keep = np.isfinite(returns).any(axis=0)
-        mean = np.nanmean(returns[:, keep], axis=0)
-        std = np.nanstd(returns[:, keep], axis=0)
-        (line,) = axis.plot(steps[keep], mean, label=label)
-        axis.fill_between(steps[keep], mean - std, mean + std, color=line.get_color(), alpha=0.25)
+        draw_curve(axis, steps, returns, label)
     axis.set_xlabel("environment steps")
     axis.set_ylabel(ylabel)
     axis.set_title(title)
@@ -38,6 +34,16 @@ def plot_learning_curves(
     axis.grid(alpha=0.3)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
+
+
+def draw_curve(axis: Any, steps: np.ndarray, returns: np.ndarray, label: str, color: str | None = None) -> None:
+    """One learning curve on a matplotlib axis: the mean over seeds `[S, U]` and a band of one std, NaNs skipped."""
+    returns = np.atleast_2d(returns)
+    keep = np.isfinite(returns).any(axis=0)
+    mean = np.nanmean(returns[:, keep], axis=0)
+    std = np.nanstd(returns[:, keep], axis=0)
+    (line,) = axis.plot(steps[keep], mean, label=label, color=color)
+    axis.fill_between(steps[keep], mean - std, mean + std, color=line.get_color(), alpha=0.25)
 
 
 def paper_label(agent_kind: str, executor: str) -> str:

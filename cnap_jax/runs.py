@@ -19,7 +19,8 @@ import jax
 
 from cnap_jax.checkpointing import restore_latest
 from cnap_jax.config import TrainConfig
-from cnap_jax.evaluation import act
+from cnap_jax.envs import make_env
+from cnap_jax.evaluation import act, record_episode
 from cnap_jax.train import TrainState, Trainer, make_train, vmap_seeds
 
 
@@ -76,6 +77,16 @@ def load_run(run_dir: Path | str) -> TrainedRun:
     for step, reason in checkpoint.rejected:
         warnings.warn(f"{run_dir}: checkpoint {step} is unusable ({reason}); using {checkpoint.step}.", stacklevel=2)
     return TrainedRun(run_dir=run_dir, trainer=trainer_for(checkpoint.config), state=checkpoint.state, step=checkpoint.step)
+
+
+def record_first_seed_episode(run: TrainedRun, greedy: bool) -> tuple[Any, float]:
+    """`evaluation.record_episode` for the run's first seed, with its first evaluation key."""
+    config = run.config
+    params, obs_stats = jax.tree.map(lambda leaf: leaf[0], (run.state.params, run.state.obs_stats))
+    return record_episode(
+        run.trainer.agent, params, obs_stats, eval_keys(config)[0], env=make_env(config.env, 1, config.episode_length),
+        config=config, greedy=greedy,
+    )
 
 
 def load_policy(run_dir: Path | str, seed_index: int = 0, greedy: bool = True) -> Callable[[Any, jax.Array], jax.Array]:

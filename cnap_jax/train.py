@@ -419,7 +419,9 @@ class Trainer:
         if self.pretrain_env is None:
             raise ConfigError("pretrained() needs CNAP with agent.pretrain_episodes > 0.")
         params_key, _, _, pretrain_key = jax.random.split(key, 4)
-        params = self.agent.init(params_key, self.env.observation_size)
+        return self._pretrain(self.agent.init(params_key, self.env.observation_size), pretrain_key)
+
+    def _pretrain(self, params: Params, pretrain_key: jax.Array) -> PretrainedTransition:
         params, obs_stats = pretrain_transition(self.agent, params, pretrain_key, env=self.pretrain_env, config=self.config)
         return PretrainedTransition(
             modules={name: params["params"][name] for name in PRETRAINED_MODULES}, obs_stats=obs_stats
@@ -427,12 +429,12 @@ class Trainer:
 
     def init(self, key: jax.Array, pretrained: PretrainedTransition | None = None) -> TrainState:
         """The train state before the first update; `pretrained` skips the pre-training, see `pretrained`."""
-        params_key, env_key, run_key, _ = jax.random.split(key, 4)
+        params_key, env_key, run_key, pretrain_key = jax.random.split(key, 4)
         params = self.agent.init(params_key, self.env.observation_size)
         env_state = self.env.reset(env_key)
         obs_stats = RunningMeanStd.create((self.env.observation_size,))
         if self.pretrain_env is not None:
-            pretrained = pretrained if pretrained is not None else self.pretrained(key)
+            pretrained = pretrained if pretrained is not None else self._pretrain(params, pretrain_key)
             params = {**params, "params": {**params["params"], **pretrained.modules}}
             obs_stats = pretrained.obs_stats
         if self.config.normalization.observations:

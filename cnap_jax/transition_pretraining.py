@@ -10,7 +10,6 @@ when PPO starts.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import optax
 
 from cnap_jax.cnap import CNAPAgent

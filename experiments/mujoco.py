@@ -167,6 +167,7 @@ def report(args: Args) -> None:
     """Writes the table, the per-seed curves CSV and the figures from the run folders that exist."""
     from matplotlib.figure import Figure
 
+    from cnap_jax.plotting import draw_curve
     from cnap_jax.run_logging import read_metrics
 
     args.results_dir.mkdir(parents=True, exist_ok=True)
@@ -217,11 +218,7 @@ def report(args: Args) -> None:
                                             ("expand_all", "CNAP expand-all", "tab:green")):
                     if (env, agent) not in curves or (agent == "expand_all" and env != "swimmer"):
                         continue
-                    steps, returns = curves[env, agent]
-                    keep = np.isfinite(returns).any(axis=0)
-                    mean, std = np.nanmean(returns[:, keep], axis=0), np.nanstd(returns[:, keep], axis=0)
-                    axis.plot(steps[keep], mean, color=color, label=label)
-                    axis.fill_between(steps[keep], mean - std, mean + std, color=color, alpha=0.2)
+                    draw_curve(axis, *curves[env, agent], label, color)
                 axis.set_title(f"{env}: {SAMPLER_TITLES[sampler]}", fontsize=9)
                 axis.set_xlabel("environment steps", fontsize=8)
                 axis.grid(alpha=0.3)
@@ -239,12 +236,9 @@ def frames(args: Args) -> None:
     from cnap_jax import rendering
 
     rendering.select_gl_backend()  # Before mujoco is imported.
-    import jax
     from matplotlib.figure import Figure
 
-    from cnap_jax.envs import make_env
-    from cnap_jax.evaluation import record_episode
-    from cnap_jax.runs import eval_keys, load_run
+    from cnap_jax.runs import load_run, record_first_seed_episode
 
     args.results_dir.mkdir(parents=True, exist_ok=True)
     for env in (env for figure in args.figures for env in FIGURES[figure] if not args.envs or env in args.envs):
@@ -254,12 +248,7 @@ def frames(args: Args) -> None:
             if not (run_dir / "checkpoints").exists():
                 continue
             run = load_run(run_dir)
-            config = run.config
-            first_seed = jax.tree.map(lambda leaf: leaf[0], (run.state.params, run.state.obs_stats))
-            states, episode_return = record_episode(
-                run.trainer.agent, *first_seed, eval_keys(config)[0], env=make_env(env, 1, config.episode_length),
-                config=config, greedy=True,
-            )
+            states, episode_return = record_first_seed_episode(run, greedy=True)
             episode = rendering.episode_frames(env, states)
             title = f"{label}: seed 0 after {run.step} updates, return {episode_return:.1f} over {len(episode)} steps"
             rows.append((title, rendering.frame_strip(episode)))
