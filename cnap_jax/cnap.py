@@ -176,11 +176,10 @@ class CNAPNetwork(nn.Module):
         planning_tree = self.grow_tree(obs, key)
         return self.read_out(planning_tree.embedding, planning_tree.node_latents[0][0])
 
-    def transition_energies(self, obs: jax.Array, one_hots: jax.Array, next_obs: jax.Array, negative_obs: jax.Array):
-        """Squared distances `[]`: predicted vs true next embedding, and negative vs true."""
-        z, next_z, negative_z = self.encoder(obs), self.encoder(next_obs), self.encoder(negative_obs)
-        predicted = self.next_embedding(z, one_hots)
-        return jnp.sum((predicted - next_z) ** 2), jnp.sum((negative_z - next_z) ** 2)
+    def transition_embeddings(self, obs: jax.Array, one_hots: jax.Array, next_obs: jax.Array):
+        """z(s), the predicted z(s) + T(z(s), a) and the true z(s'), each `[k]`."""
+        z = self.encoder(obs)
+        return z, self.next_embedding(z, one_hots), self.encoder(next_obs)
 
 
 @flax.struct.dataclass
@@ -265,12 +264,15 @@ class CNAPAgent:
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """TransE: pull z + T(z, a) onto z(s'), push the embedding of another state away.
 
-        Negatives are the minibatch's own observations, shuffled.
+        Negatives are the minibatch's own observations, shuffled, so their embeddings are
+        the shuffled z(s).
         """
-        negatives = obs[jax.random.permutation(key, obs.shape[0])]
         one_hots = jax.nn.one_hot(bins, self.network.tree.num_bins, dtype=jnp.float32)
-        energy = functools.partial(self.network.apply, params, method=CNAPNetwork.transition_energies)
-        positive, negative = jax.vmap(energy)(obs, one_hots, next_obs, negatives)
+        embed = functools.partial(self.network.apply, params, method=CNAPNetwork.transition_embeddings)
+        z, predicted, next_z = jax.vmap(embed)(obs, one_hots, next_obs)
+        negative_z = z[jax.random.permutation(key, obs.shape[0])]
+        positive = jnp.sum((predicted - next_z) ** 2, axis=-1)
+        negative = jnp.sum((negative_z - next_z) ** 2, axis=-1)
         scale = 1.0 / (2.0 * self.transition_sigma**2)
         positive_loss = (scale * positive).mean()
         negative_loss = jax.nn.relu(self.transition_hinge - scale * negative).mean()

@@ -87,7 +87,6 @@ class Transition:
       log_prob: `[B]` log-probability of `bins` at acting time.
       value: `[B]` V(obs) at acting time.
       next_obs: `[B, O]` normalized observation reached, before auto-reset.
-      next_value: `[B]` V(next_obs), the bootstrap of a time-limited episode.
       reward: `[B]` (scaled) reward.
       terminated: `[B]` bool, next_obs is terminal.
       done: `[B]` bool, the episode ended (terminated or truncated).
@@ -102,7 +101,6 @@ class Transition:
     log_prob: jax.Array
     value: jax.Array
     next_obs: jax.Array
-    next_value: jax.Array
     reward: jax.Array
     terminated: jax.Array
     done: jax.Array
@@ -203,7 +201,7 @@ def rollout_step(
 ) -> tuple[TrainState, Transition]:
     """Acts in every env once and records the transition."""
     num_envs = env.num_envs
-    key, act_key, sample_key, bootstrap_key = jax.random.split(state.key, 4)
+    key, act_key, sample_key = jax.random.split(state.key, 3)
     batched_apply = jax.vmap(agent.apply, in_axes=(None, 0, 0))
 
     obs = normalize_observations(state.obs_stats, state.env_state.obs, config.normalization)
@@ -223,7 +221,6 @@ def rollout_step(
             reward, done, config.ppo.gamma, config.normalization.clip
         )
     next_obs = normalize_observations(obs_stats, env_state.final_obs, config.normalization)
-    next_value = batched_apply(state.params, next_obs, jax.random.split(bootstrap_key, num_envs)).value
 
     transition = Transition(
         obs=obs,
@@ -232,7 +229,6 @@ def rollout_step(
         log_prob=log_prob,
         value=output.value,
         next_obs=next_obs,
-        next_value=next_value,
         reward=reward,
         terminated=env_state.terminated,
         done=done,
@@ -302,12 +298,38 @@ def minibatch_step(
     return OptimizationState(params=params, opt_state=opt_state, key=key), metrics
 
 
-def make_batch(transitions: Transition, config: TrainConfig) -> Batch:
-    """GAE over a `[T, B]` rollout, flattened to `[T * B]` samples."""
+def bootstrap_values(
+    state: TrainState, transitions: Transition, key: jax.Array, *, agent: Agent, env: VectorEnv, config: TrainConfig
+) -> jax.Array:
+    """V(s'_t) `[T, B]` of the states the rollout reached, for GAE; `state` is the state after it.
+
+    Where an episode goes on, s'_t is the next step's observation, whose value the rollout
+    already computed (for CNAP with that step's tree sample); after the last step it is the
+    envs' current observation. Only the final observations of truncated episodes need a pass
+    of their own. An env truncates at most once per `episode_length` steps, so at most
+    `B * ceil(T / episode_length)` of them are gathered into one fixed-size batch, evaluated
+    together with the current observations: B (1 + ceil(T / episode_length)) network calls
+    per rollout instead of T * B.
+    """
+    unroll_length, num_envs = transitions.done.shape
+    capacity = num_envs * -(-unroll_length // env.episode_length)
+    truncated = (transitions.done & ~transitions.terminated).reshape(-1)
+    (truncated_index,) = jnp.nonzero(truncated, size=capacity, fill_value=truncated.shape[0])
+    truncated_obs = jnp.take(transitions.next_obs.reshape((truncated.shape[0], -1)), truncated_index, axis=0, mode="clip")
+    current_obs = normalize_observations(state.obs_stats, state.env_state.obs, config.normalization)
+    obs = jnp.concatenate([current_obs, truncated_obs])
+    values = jax.vmap(agent.apply, in_axes=(None, 0, 0))(state.params, obs, jax.random.split(key, obs.shape[0])).value
+    following = jnp.concatenate([transitions.value[1:], values[None, :num_envs]]).reshape(-1)
+    # Padding indices are out of bounds and dropped.
+    return following.at[truncated_index].set(values[num_envs:], mode="drop").reshape(unroll_length, num_envs)
+
+
+def make_batch(transitions: Transition, next_values: jax.Array, config: TrainConfig) -> Batch:
+    """GAE over a `[T, B]` rollout with `next_values` `[T, B]` V(s'_t), flattened to `[T * B]` samples."""
     advantages, targets = compute_gae(
         rewards=transitions.reward,
         values=transitions.value,
-        next_values=transitions.next_value,
+        next_values=next_values,
         terminated=transitions.terminated,
         done=transitions.done,
         gamma=config.ppo.gamma,
@@ -355,7 +377,10 @@ def train_iteration(
     state, transitions = jax.lax.scan(
         functools.partial(rollout_step, agent=agent, env=env, config=config), state, None, ppo.unroll_length
     )
-    batch = make_batch(transitions, config)
+    key, bootstrap_key = jax.random.split(state.key)
+    state = state.replace(key=key)
+    next_values = bootstrap_values(state, transitions, bootstrap_key, agent=agent, env=env, config=config)
+    batch = make_batch(transitions, next_values, config)
 
     def epoch(optimization: OptimizationState, _: Any) -> tuple[OptimizationState, Metrics]:
         key, permutation_key = jax.random.split(optimization.key)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cnap_jax.config import MUJOCO_ENVS, AgentConfig, PPOConfig, TrainConfig, preset
-from cnap_jax.train import make_batch, make_train, rollout_step, train_iteration, vmap_seeds
+from cnap_jax.train import bootstrap_values, make_batch, make_train, rollout_step, train_iteration, vmap_seeds
 
 
 def tiny_config(env: str = "mountaincar", **ppo_changes) -> TrainConfig:
@@ -102,11 +102,14 @@ def test_scan_bodies_run_alone():
     assert transition.obs.shape == (4, 2)
     assert transition.bins.shape == (4, 1) and transition.bins.dtype == jnp.int32
     assert ((transition.bins >= 0) & (transition.bins < 5)).all()
-    assert transition.next_value.shape == (4,)
+    assert transition.next_obs.shape == (4, 2)
     assert not np.array_equal(next_state.key, state.key)
 
-    _, transitions = jax.lax.scan(step, state, None, 8)
-    batch = make_batch(transitions, trainer.config)
+    after, transitions = jax.lax.scan(step, state, None, 8)
+    next_values = bootstrap_values(
+        after, transitions, jax.random.PRNGKey(2), agent=trainer.agent, env=trainer.env, config=trainer.config
+    )
+    batch = make_batch(transitions, next_values, trainer.config)
     assert batch.obs.shape == (32, 2) and batch.advantage.shape == (32,)
 
     iteration = functools.partial(
@@ -118,6 +121,33 @@ def test_scan_bodies_run_alone():
     assert float(metrics["loss/first_ratio_mean"]) == pytest.approx(1.0, abs=1e-6)
     changed = jax.tree.map(lambda a, b: not np.allclose(a, b), state.params, new_state.params)
     assert any(jax.tree.leaves(changed))
+
+
+@pytest.mark.parametrize("kind", ["ppo", "cnap"])
+def test_bootstrap_values_are_the_values_of_the_reached_states(kind):
+    """The rollout's own values and the one gathered pass equal V(s'_t) computed at every step.
+
+    Episodes of 6 steps truncate twice in a 13-step rollout; expand-all makes CNAP's
+    tree, and so its value, independent of the sampling key.
+    """
+    config = tiny_config()
+    if kind == "cnap":
+        agent = dataclasses.replace(config.agent, kind="cnap", sampler="expand_all", transition_hidden_size=8)
+        config = dataclasses.replace(config, agent=agent)
+    trainer = make_train(config)
+    state = trainer.init(jax.random.PRNGKey(1))
+    step = functools.partial(rollout_step, agent=trainer.agent, env=trainer.env, config=trainer.config)
+    after, transitions = jax.lax.scan(step, state, None, 13)
+    next_values = bootstrap_values(
+        after, transitions, jax.random.PRNGKey(2), agent=trainer.agent, env=trainer.env, config=trainer.config
+    )
+    keys = jax.random.split(jax.random.PRNGKey(3), 13 * 4).reshape(13, 4, -1)
+    apply = jax.vmap(jax.vmap(trainer.agent.apply, in_axes=(None, 0, 0)), in_axes=(None, 0, 0))
+    direct = apply(state.params, transitions.next_obs, keys).value
+    truncated = np.asarray(transitions.done & ~transitions.terminated)
+    assert (truncated.sum(axis=0) == 2).all() and not truncated[-1].any()
+    reached = ~np.asarray(transitions.terminated)
+    np.testing.assert_allclose(np.asarray(next_values)[reached], np.asarray(direct)[reached], rtol=1e-5, atol=1e-6)
 
 
 def test_unknown_env_fails_before_compiling():
