@@ -30,6 +30,7 @@ import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
 from cnap_jax.executor import params_sha256
+from cnap_jax.host import to_host
 
 CHECKPOINT_DIR = "checkpoints"
 SET_ASIDE_DIR = "rejected_checkpoints"
@@ -154,7 +155,7 @@ class RunCheckpointer:
 
         The state is copied to the host here, so training may go on while orbax writes it.
         """
-        host_state = jax.device_get(state)
+        host_state = to_host(state)
         step = int(np.asarray(host_state.update).flat[0])  # Seeds train in lockstep.
         meta = {
             "update": step,

@@ -210,3 +210,17 @@ def test_find_non_finite_names_parameters_after_the_chunk():
     all_finite = jax.tree.map(lambda leaf: np.ones_like(leaf), params_finite)
     metrics["loss/grad_norm"] = np.ones((2, 3))
     assert find_non_finite(metrics, all_finite, 4) is None
+
+
+@pytest.mark.slow  # About 2 minutes on a 2-core CPU.
+def test_cli_finishes_on_humanoid_with_two_seeds(tmp_path):
+    """Checkpointing and logging copy a still-running seed-vmapped MJX program's output to the
+    host; on a 2-core CPU that copy never returned before `to_host` waited for the program."""
+    command = [
+        sys.executable, "-m", "cnap_jax.train", "--env", "humanoid", "--preset", "paper", "--seeds", "2",
+        "--num-envs", "32", "--unroll-length", "4", "--epochs", "1", "--minibatches", "2", "--total-steps", "256",
+        "--episode-length", "20", "--eval-episodes", "1", "--out", str(tmp_path), "--name", "humanoid",
+    ]
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    assert json.loads((tmp_path / "humanoid" / "eval.json").read_text())["greedy"]["episodes"] == 2
