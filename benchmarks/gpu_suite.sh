@@ -24,18 +24,22 @@ bench() {  # bench NAME SECONDS ARGS...: a throughput.py run whose JSON joins re
   [ -f "/tmp/gpu_suite_logs/$name.json" ] && { tr -d '\n' < "/tmp/gpu_suite_logs/$name.json"; echo; } >> "$OUT/results.jsonl"
 }
 
-# Two parts, so that each fits one 10-minute device call: `part1` then `part2` (default: both).
+# Three parts, so that each fits one 10-minute device call (default: all three). The limits
+# leave room for a fresh machine, where compiling one humanoid training program took ~90 s.
 # part1: PPO against the physics, CNAP d = 1 at the same batch, the data-parallel path on one
-# device, and CNAP d = 2, 3 on shorter rollouts (K^d leaves per state). part2: executor
-# pretraining, a humanoid CLI run, Brax's PPO.
-if [ "${1:-all}" != part2 ]; then
-  bench ppo 165 --skip-brax
-  bench cnap_d1 110 --agent cnap --executor "$EXECUTOR" --skip-brax --skip-physics
-  step scaling 90 python3 benchmarks/scaling.py --env humanoid --envs-per-device 2048 --updates 5
-  bench cnap_d2 85 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --unroll-length 16 --updates 2 --skip-brax --skip-physics
-  bench cnap_d3 100 --agent cnap --executor "$EXECUTOR" --gnn-steps 3 --unroll-length 16 --updates 1 --skip-brax --skip-physics
+# device. part2: executor pretraining, a humanoid CLI run, Brax's PPO. part3: CNAP d = 2, 3
+# on shorter rollouts (K^d leaves per state).
+part=${1:-all}
+if [ "$part" = all ] || [ "$part" = part1 ]; then
+  bench ppo 200 --skip-brax --updates 3
+  bench cnap_d1 150 --agent cnap --executor "$EXECUTOR" --skip-brax --skip-physics --updates 3
+  step scaling 120 python3 benchmarks/scaling.py --env humanoid --envs-per-device 2048 --updates 3
 fi
-if [ "${1:-all}" != part1 ]; then
+if [ "$part" = all ] || [ "$part" = part3 ]; then
+  bench cnap_d2 250 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --unroll-length 16 --updates 2 --skip-brax --skip-physics
+  bench cnap_d3 300 --agent cnap --executor "$EXECUTOR" --gnn-steps 3 --unroll-length 16 --updates 1 --skip-brax --skip-physics
+fi
+if [ "$part" = all ] || [ "$part" = part2 ]; then
   step pretrain_erdos_renyi 70 python3 -m cnap_jax.pretrain --graph erdos_renyi --out /tmp/gpu_suite_executor
   step train_humanoid_fast 240 python3 -m cnap_jax.train --env humanoid --preset fast --total-steps 655360 --eval-episodes 16 --out /tmp/gpu_suite_runs
   for f in eval.json metrics.csv learning_curve.png; do cp /tmp/gpu_suite_runs/*/"$f" "$OUT/humanoid_fast_$f" 2>/dev/null; done
