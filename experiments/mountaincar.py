@@ -82,6 +82,8 @@ class Args:
     """Base seed."""
     max_tree_leaves: int | None = None
     """Skip CNAP variants whose expand-all tree has more leaves (bins^steps) than this; None runs all."""
+    results_dir: Path = RESULTS
+    """Folder of `mountaincar_rows.json` (rows measured so far, continued) and the tables written from it."""
 
 
 def run_variant(
@@ -189,8 +191,8 @@ def write_results(rows: dict[str, Row], args: Args) -> None:
                 f"{training.mean():.2f} +- {training.std():.2f} | {row.seconds:.0f} | {row.device} |"
             )
         lines.append("")
-    (RESULTS / "mountaincar.md").write_text("\n".join(lines))
-    with (RESULTS / "mountaincar_per_seed.csv").open("w", newline="") as file:
+    (args.results_dir / "mountaincar.md").write_text("\n".join(lines))
+    with (args.results_dir / "mountaincar_per_seed.csv").open("w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["agent", "bins", "gnn_steps", "seed", "mean_return", "mean_training_return", "training_rollouts_reaching_goal"])
         for key, row in rows.items():
@@ -200,8 +202,8 @@ def write_results(rows: dict[str, Row], args: Args) -> None:
 
 
 def main(args: Args) -> None:
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    store = RESULTS / "mountaincar_rows.json"
+    args.results_dir.mkdir(parents=True, exist_ok=True)
+    store = args.results_dir / "mountaincar_rows.json"
     settings = {"seeds": args.seeds, "eval_episodes": args.eval_episodes, "seed": args.seed}
     saved = json.loads(store.read_text()) if store.exists() else {"settings": settings, "rows": {}}
     if saved["settings"] != settings:
@@ -223,7 +225,7 @@ def main(args: Args) -> None:
             write_results(rows, args)
             print(f"{key}: {rows[key].mean:.2f} +- {rows[key].std:.2f}, {rows[key].seconds:.0f} s", flush=True)
     write_results(rows, args)
-    print(f"done in {time.perf_counter() - start:.0f} s; {len(rows)} rows measured; {RESULTS / 'mountaincar.md'}")
+    print(f"done in {time.perf_counter() - start:.0f} s; {len(rows)} rows measured; {args.results_dir / 'mountaincar.md'}")
 
 
 if __name__ == "__main__":
