@@ -10,8 +10,9 @@ import jax
 def to_host(tree: Any) -> Any:
     """`jax.device_get(tree)`, once every array of `tree` is computed.
 
-    Why not `jax.device_get` alone: on a 2-core CPU (jax 0.10.2), copying the output of a
-    seed-vmapped MJX program to the host while that program still runs never returns, and
-    waiting for the program first avoids it. Seen with humanoid at 2 or more seeds.
+    The one place where training programs' outputs reach the host. It was written against
+    CPU hangs at the first host copy of seed-vmapped MJX programs (jax 0.10.2, 2-core CPU);
+    their cause turned out to be the batched QR of the orthogonal initializer
+    (`cnap_jax.networks.orthogonal`), and waiting first does not prevent them.
     """
     return jax.device_get(jax.block_until_ready(tree))

@@ -17,7 +17,7 @@ import dataclasses
 from typing import Any, Protocol
 
 import flax.linen as nn
-from flax.linen.initializers import orthogonal
+from flax.linen.initializers import orthogonal as batched_orthogonal
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -53,6 +53,23 @@ class Agent(Protocol):
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """A loss on a minibatch of transitions `obs [M, O]`, `bins [M, D]`, `next_obs [M, O]`."""
         ...
+
+
+def orthogonal(scale: float) -> nn.initializers.Initializer:
+    """flax's orthogonal initializer, computed one matrix at a time under `jax.vmap`.
+
+    Why: vmapped over seeds, flax's version is one batched LAPACK QR, which jax 0.10.2 runs
+    through `ParallelBatchMap` on the CPU's intra-op thread pool from inside a program whose
+    other operations occupy that pool; on the 2-core CPU, `jax.jit(vmap_seeds(trainer.init))`
+    for swimmer with 5 seeds then never finished in 8 of 9 tries (every thread waiting, in
+    `jax::QrFactorization`). One QR per seed gives the same matrices.
+    """
+    batched = batched_orthogonal(scale)
+
+    def init(key: jax.Array, shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.Array:
+        return jax.custom_batching.sequential_vmap(lambda k: batched(k, shape, dtype))(key)
+
+    return init
 
 
 class Encoder(nn.Module):
