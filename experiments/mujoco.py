@@ -128,8 +128,11 @@ def train(args: Args) -> None:
                if (command := train_command(args, env, agent)) is not None]
     environment = dict(os.environ)
     if args.jobs > 1:
-        # Each process would otherwise reserve most of the GPU's memory for itself.
-        environment["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.9 / args.jobs:.3f}"
+        # Each process would otherwise reserve most of the GPU's memory for itself. Reserving
+        # 0.9 / jobs up front left too little for 10 processes' CUDA contexts on an H100
+        # (cuBLAS failed to start), so each takes what it uses, up to its share.
+        environment["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
+        environment["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.8 / args.jobs:.3f}"
     deadline = None if args.time_limit is None else time.monotonic() + args.time_limit
     running: list[tuple[str, subprocess.Popen, float]] = []
     while pending or running:
@@ -187,6 +190,8 @@ def report(args: Args) -> None:
             if not (run_dir / "metrics.csv").exists():
                 continue
             metrics = read_metrics(run_dir)
+            if not metrics["update"].size:  # Stopped before its first chunk was logged.
+                continue
             steps, returns = metrics["train/env_steps"][0], metrics["train/episode_return"]
             curves[env, agent] = steps, returns
             for seed in range(returns.shape[0]):
