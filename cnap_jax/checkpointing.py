@@ -30,7 +30,6 @@ import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
 from cnap_jax.executor import params_sha256
-from cnap_jax.host import to_host
 
 CHECKPOINT_DIR = "checkpoints"
 SET_ASIDE_DIR = "rejected_checkpoints"
@@ -155,7 +154,7 @@ class RunCheckpointer:
 
         The state is copied to the host here, so training may go on while orbax writes it.
         """
-        host_state = to_host(state)
+        host_state = jax.device_get(state)
         step = int(np.asarray(host_state.update).flat[0])  # Seeds train in lockstep.
         meta = {
             "update": step,

@@ -37,7 +37,6 @@ from cnap_jax.checkpointing import (
 from cnap_jax.config import ConfigError, TrainConfig, preset, validate
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds, format_summary, summarize
-from cnap_jax.host import to_host
 from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import paper_label, plot_learning_curves
 from cnap_jax.run_logging import RunLogger, read_metrics
@@ -244,7 +243,7 @@ def train_in_chunks(
         for first in range(start, num_updates, chunk):
             chunk_start = time.perf_counter()
             states, metrics, params_finite = run_chunk(states)
-            metrics, params_finite = to_host((metrics, params_finite))
+            metrics, params_finite = jax.device_get((metrics, params_finite))
             chunk_seconds = time.perf_counter() - chunk_start
             elapsed += chunk_seconds
             logger.log_updates(metrics, first + 1)

@@ -12,7 +12,6 @@ from cnap_jax import distributions
 from cnap_jax.config import TrainConfig
 from cnap_jax.discretization import bins_to_actions
 from cnap_jax.envs import VectorEnv
-from cnap_jax.host import to_host
 from cnap_jax.networks import Agent, Params
 from cnap_jax.normalization import RunningMeanStd
 from cnap_jax.train import normalize_observations, vmap_seeds
@@ -102,7 +101,7 @@ def evaluate_seeds(
     def all_modes(p, stats, key):
         return vmap_seeds(lambda g: evaluate(agent, p, stats, key, env=env, config=config, greedy=g))(greedy)
 
-    returns = to_host(jax.jit(vmap_seeds(all_modes))(params, obs_stats, keys))
+    returns = jax.device_get(jax.jit(vmap_seeds(all_modes))(params, obs_stats, keys))
     return {mode: returns[:, index] for index, mode in enumerate(modes)}
 
 
@@ -161,7 +160,7 @@ def record_episode(
         first_and_rest = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), initial.inner, inners)
         return first_and_rest, done[:, 0], completed[:, 0]
 
-    inners, done, completed = to_host(run(reset_key, run_key))
+    inners, done, completed = jax.device_get(run(reset_key, run_key))
     # The time limit ends every episode within the scan.
     end = int(np.argmax(done))
     states = jax.tree.map(lambda leaf: leaf[: end + 1, 0], inners)

@@ -17,7 +17,7 @@ import dataclasses
 from typing import Any, Protocol
 
 import flax.linen as nn
-from flax.linen.initializers import orthogonal as batched_orthogonal
+from flax.linen.initializers import orthogonal as flax_orthogonal
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -64,10 +64,10 @@ def orthogonal(scale: float) -> nn.initializers.Initializer:
     for swimmer with 5 seeds then never finished in 8 of 9 tries (every thread waiting, in
     `jax::QrFactorization`). One QR per seed gives the same matrices.
     """
-    batched = batched_orthogonal(scale)
+    flax_init = flax_orthogonal(scale)
 
     def init(key: jax.Array, shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.Array:
-        return jax.custom_batching.sequential_vmap(lambda k: batched(k, shape, dtype))(key)
+        return jax.custom_batching.sequential_vmap(lambda k: flax_init(k, shape, dtype))(key)
 
     return init
 

@@ -26,7 +26,6 @@ import tyro
 from cnap_jax.config import preset
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds
-from cnap_jax.host import to_host
 from cnap_jax.runs import eval_keys, train_keys
 from cnap_jax.train import PretrainedTransition, make_train, vmap_seeds
 
@@ -112,7 +111,7 @@ def run_variant(
         pretrained[variant.bins] = jax.jit(vmap_seeds(trainer.pretrained))(keys)
     shared = pretrained.get(variant.bins) if agent.kind == "cnap" else None
     states, metrics = jax.jit(vmap_seeds(trainer.train))(keys, shared)
-    training_returns = to_host(metrics["train/episode_return"])
+    training_returns = jax.device_get(metrics["train/episode_return"])
     eval_env = make_env("mountaincar", args.eval_episodes)
     returns = evaluate_seeds(
         trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config, modes=("sampled",)

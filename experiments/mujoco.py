@@ -130,7 +130,7 @@ def train(args: Args) -> None:
     if args.jobs > 1:
         # Each process would otherwise reserve most of the GPU's memory for itself. Reserving
         # 0.9 / jobs up front left too little for 10 processes' CUDA contexts on an H100
-        # (cuBLAS failed to start), so each takes what it uses, up to its share.
+        # (cuBLAS and cuSolver failed to start), so each takes what it uses, up to its share.
         environment["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
         environment["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.8 / args.jobs:.3f}"
     deadline = None if args.time_limit is None else time.monotonic() + args.time_limit

@@ -214,8 +214,8 @@ def test_find_non_finite_names_parameters_after_the_chunk():
 
 @pytest.mark.slow  # About 2 minutes on a 2-core CPU.
 def test_cli_finishes_on_humanoid_with_two_seeds(tmp_path):
-    """Checkpointing and logging copy a still-running seed-vmapped MJX program's output to the
-    host; on a 2-core CPU that copy never returned before `to_host` waited for the program."""
+    """Seed-vmapped MJX programs once hung on the 2-core CPU at their first host copy; the
+    cause was the batched QR of the orthogonal initializer (`cnap_jax.networks.orthogonal`)."""
     command = [
         sys.executable, "-m", "cnap_jax.train", "--env", "humanoid", "--preset", "paper", "--seeds", "2",
         "--num-envs", "32", "--unroll-length", "4", "--epochs", "1", "--minibatches", "2", "--total-steps", "256",
