@@ -54,8 +54,33 @@ class TreeSpec:
     """Discount written on every edge, as in the executor's pretraining."""
 
 
+class SharedInputDense(nn.Module):
+    """`nn.Dense` over [shared, own] (or [own, shared]) inputs of many rows, without the concatenation.
+
+    Each of a node's K children reads the same `shared` features `[P, S]` beside its own
+    `[P, K, F]`. The shared rows of the kernel meet them once per node instead of once per
+    child, and the `[P, K, S + F]` concatenation, the largest array of the tree, is never
+    built. Same parameters, initialization and output as `nn.Dense(features)` over the
+    concatenation.
+    """
+
+    features: int
+    shared_first: bool = True
+    """Where the shared inputs sit in the concatenation the kernel's rows follow."""
+
+    @nn.compact
+    def __call__(self, shared: jax.Array, own: jax.Array) -> jax.Array:
+        num_shared, num_own = shared.shape[-1], own.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (num_shared + num_own, self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        shared_kernel, own_kernel = (
+            (kernel[:num_shared], kernel[num_shared:]) if self.shared_first else (kernel[num_own:], kernel[:num_own])
+        )
+        return (shared @ shared_kernel + bias)[:, None] + own @ own_kernel
+
+
 class Transition(nn.Module):
-    """T: the change of embedding `[..., k]` from `[..., k + D*N]` = [z, action one-hots].
+    """T: the change of embedding of K children `[P, K, k]` from [z `[P, k]`, action one-hots `[P, K, D*N]`].
 
     A 3-layer MLP with LayerNorm before the last layer, as in XLVIN; the next embedding is
     `z + T([z, a])`.
@@ -65,10 +90,10 @@ class Transition(nn.Module):
     embedding_size: int
 
     @nn.compact
-    def __call__(self, inputs: jax.Array) -> jax.Array:
-        x = nn.relu(nn.Dense(self.hidden_size)(inputs))
-        x = nn.relu(nn.Dense(self.hidden_size)(x))
-        return nn.Dense(self.embedding_size)(nn.LayerNorm()(x))
+    def __call__(self, z: jax.Array, actions: jax.Array) -> jax.Array:
+        x = nn.relu(SharedInputDense(self.hidden_size, name="Dense_0")(z, actions))
+        x = nn.relu(nn.Dense(self.hidden_size, name="Dense_1")(x))
+        return nn.Dense(self.embedding_size, name="Dense_2")(nn.LayerNorm()(x))
 
 
 class CNAPNetwork(nn.Module):
@@ -86,7 +111,7 @@ class CNAPNetwork(nn.Module):
         self.transition = Transition(self.transition_hidden_size, self.embedding_size)
         self.heads = PolicyValueHeads(tree.action_dim, tree.num_bins)
         self.node_projection = nn.Dense(self.executor_hidden_size)
-        self.edge_projection = nn.Dense(self.executor_hidden_size)
+        self.edge_projection = SharedInputDense(self.executor_hidden_size, shared_first=False)
         self.output_projection = nn.Dense(self.embedding_size)
         if tree.sampler == "learned_gaussian":
             self.sampler_mean = nn.Dense(tree.action_dim)
@@ -95,10 +120,9 @@ class CNAPNetwork(nn.Module):
             self.sampler_logits = nn.Dense(tree.action_dim * tree.num_bins)
 
     def next_embedding(self, z: jax.Array, one_hots: jax.Array) -> jax.Array:
-        """z' = z + T(z, a) for embeddings `[..., k]` and actions `[..., D, N]`."""
+        """The children z' = z + T(z, a) `[P, K, k]` of embeddings `[P, k]` along actions `[P, K, D, N]`."""
         flat_actions = one_hots.reshape(one_hots.shape[:-2] + (-1,))
-        z = jnp.broadcast_to(z, flat_actions.shape[:-1] + z.shape[-1:])
-        return z + self.transition(jnp.concatenate([z, flat_actions], axis=-1))
+        return z[:, None] + self.transition(z, flat_actions)
 
     def sampler_inputs(self, z: jax.Array) -> dict[str, jax.Array]:
         """The distribution parameters the sampler reads at nodes with embeddings `[P, k]`."""
@@ -131,13 +155,13 @@ class CNAPNetwork(nn.Module):
         )
         node_keys = jax.random.split(key, parents.shape[0])
         one_hots = jax.vmap(sampler)(node_keys, self.sampler_inputs(parents))
-        children = self.next_embedding(parents[:, None, :], one_hots)
+        children = self.next_embedding(parents, one_hots)
         return children, one_hots
 
     def grow_tree(self, obs: jax.Array, key: jax.Array) -> "PlanningTree":
         """Encodes obs and grows its planning tree, projected to the executor's width."""
         tree = self.tree
-        K, H = tree.num_neighbours, self.executor_hidden_size
+        K = tree.num_neighbours
         z = self.encoder(obs)
         levels = [z[None]]  # level l: [K^l, k]
         level_one_hots = []  # level l >= 1: [K^l, D, N], the action that led to each node
@@ -147,9 +171,10 @@ class CNAPNetwork(nn.Module):
             level_one_hots.append(one_hots.reshape((-1,) + one_hots.shape[2:]))
         edge_latents = []
         for one_hots in level_one_hots:
-            gamma = jnp.full((one_hots.shape[0], 1), tree.gamma)
-            edge_inputs = jnp.concatenate([one_hots.reshape(one_hots.shape[0], -1), gamma], axis=-1)
-            edge_latents.append(self.edge_projection(edge_inputs).reshape(-1, K, H))
+            # Edge inputs are [action one-hots, gamma]; gamma is shared by a parent's K edges.
+            parents_one_hots = one_hots.reshape(-1, K, one_hots.shape[1] * one_hots.shape[2])
+            gamma = jnp.full((parents_one_hots.shape[0], 1), tree.gamma)
+            edge_latents.append(self.edge_projection(gamma, parents_one_hots))
 
         root_actions = jnp.argmax(level_one_hots[0], axis=-1)  # [K, D]
         same_action = jnp.all(root_actions[:, None] == root_actions[None], axis=-1)
@@ -179,7 +204,7 @@ class CNAPNetwork(nn.Module):
     def transition_embeddings(self, obs: jax.Array, one_hots: jax.Array, next_obs: jax.Array):
         """z(s), the predicted z(s) + T(z(s), a) and the true z(s'), each `[k]`."""
         z = self.encoder(obs)
-        return z, self.next_embedding(z, one_hots), self.encoder(next_obs)
+        return z, self.next_embedding(z[None], one_hots[None, None])[0, 0], self.encoder(next_obs)
 
 
 @flax.struct.dataclass

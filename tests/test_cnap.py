@@ -1,6 +1,8 @@
 import dataclasses
 import functools
 
+import chex
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,7 +10,7 @@ import optax
 import pytest
 
 from cnap_jax import samplers
-from cnap_jax.cnap import CNAPAgent, CNAPNetwork, TreeSpec, execute_tree
+from cnap_jax.cnap import CNAPAgent, CNAPNetwork, SharedInputDense, TreeSpec, execute_tree
 from cnap_jax.config import SAMPLERS, AgentConfig, ConfigError, PPOConfig, TrainConfig
 from cnap_jax.executor import Processor, init_executor, processor_params_of
 from cnap_jax.train import make_train, train_iteration
@@ -82,8 +84,23 @@ def test_tree_children_hang_under_their_parents():
     for level in (0, 1):
         parents, children = tree.node_embeddings[level], tree.node_embeddings[level + 1]
         for child in range(children.shape[0]):
-            expected = next_embedding(parents[child // 3], tree.node_actions[level][child])
-            np.testing.assert_allclose(children[child], expected, rtol=1e-5, atol=1e-6)
+            expected = next_embedding(parents[child // 3][None], tree.node_actions[level][child][None, None])
+            np.testing.assert_allclose(children[child], expected[0, 0], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("shared_first", [True, False])
+def test_shared_input_dense_is_dense_over_the_concatenation(shared_first):
+    shared = jax.random.normal(jax.random.PRNGKey(0), (3, 4))
+    own = jax.random.normal(jax.random.PRNGKey(1), (3, 5, 6))
+    layer = SharedInputDense(7, shared_first=shared_first)
+    params = layer.init(jax.random.PRNGKey(2), shared, own)
+    broadcast = jnp.broadcast_to(shared[:, None], (3, 5, 4))
+    inputs = jnp.concatenate([broadcast, own] if shared_first else [own, broadcast], axis=-1)
+    dense = nn.Dense(7)
+    dense_params = dense.init(jax.random.PRNGKey(2), inputs)
+    # Same initialization as nn.Dense, and the same function of the concatenated inputs.
+    chex.assert_trees_all_equal(params, dense_params)
+    np.testing.assert_allclose(layer.apply(params, shared, own), dense.apply(params, inputs), rtol=1e-5, atol=1e-6)
 
 
 def test_dense_tree_execution_matches_segment_max_graph():
