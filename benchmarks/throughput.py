@@ -104,19 +104,31 @@ def vector_env_steps_per_second(env_name: str, num_envs: int, steps: int) -> flo
     return random_action_steps_per_second(env.step, state, num_envs, spec.low, spec.high, steps)
 
 
-def cnap_jax_steps_per_second(args: Args) -> float:
+def benchmark_config(
+    env: str, agent: str, sampler: str, num_envs: int, unroll_length: int, num_epochs: int, num_minibatches: int,
+    updates: int, executor: str = "erdos_renyi", neighbours: int = 10, gnn_steps: int = 1, num_seeds: int = 1,
+) -> TrainConfig:
+    """The benchmarked training: `updates` PPO iterations, N = 11 bins, 3 x 64-wide networks."""
     ppo = PPOConfig(
-        total_steps=args.updates * args.num_envs * args.unroll_length,
-        num_envs=args.num_envs,
-        unroll_length=args.unroll_length,
-        num_epochs=args.num_epochs,
-        num_minibatches=args.num_minibatches,
+        total_steps=updates * num_envs * unroll_length,
+        num_envs=num_envs,
+        unroll_length=unroll_length,
+        num_epochs=num_epochs,
+        num_minibatches=num_minibatches,
     )
-    agent = AgentConfig(
-        kind=args.agent, num_bins=11, hidden_size=64, embedding_size=64, sampler=args.sampler, executor=args.executor,
-        num_neighbours=args.neighbours, gnn_steps=args.gnn_steps,
+    agent_config = AgentConfig(
+        kind=agent, num_bins=11, hidden_size=64, embedding_size=64, sampler=sampler, executor=executor,
+        num_neighbours=neighbours, gnn_steps=gnn_steps,
     )
-    config = TrainConfig(env=args.env, agent=agent, ppo=ppo)
+    return TrainConfig(env=env, agent=agent_config, ppo=ppo, num_seeds=num_seeds)
+
+
+def cnap_jax_steps_per_second(args: Args) -> float:
+    config = benchmark_config(
+        args.env, args.agent, args.sampler, args.num_envs, args.unroll_length, args.num_epochs, args.num_minibatches,
+        args.updates, args.executor, args.neighbours, args.gnn_steps,
+    )
+    ppo = config.ppo
     trainer = make_train(config)
     run = jax.jit(functools.partial(trainer.run, num_updates=args.updates))
     state = blocked(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
