@@ -62,6 +62,10 @@ def _unavailable_message(cause: str) -> str:
     )
 
 
+RENDERED_PLANE_HALF_SIZE = 2000.0
+"""Metres: half the side of every floor plane as drawn, beyond where an episode can run."""
+
+
 def mujoco_model(env_name: str) -> Any:
     """The `mujoco.MjModel` that environment `env_name` simulates through MJX."""
     import mujoco
@@ -80,6 +84,15 @@ def mujoco_frames(env_name: str, qpos: np.ndarray, width: int, height: int) -> n
     import mujoco
 
     model = mujoco_model(env_name)
+    # A plane collides as if infinite but is drawn at its size, and a fast runner leaves
+    # brax's 40 m floor within an episode; drawn larger, the floor stays under it.
+    # Its texture repeats so many times over the plane, so those grow with it.
+    for plane in np.flatnonzero(model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE):
+        growth = np.maximum(RENDERED_PLANE_HALF_SIZE / model.geom_size[plane, :2], 1.0)
+        model.geom_size[plane, :2] *= growth
+        material = model.geom_matid[plane]
+        if material >= 0 and not model.mat_texuniform[material]:
+            model.mat_texrepeat[material] *= growth
     data = mujoco.MjData(model)
     try:
         renderer = mujoco.Renderer(model, height, width)

@@ -99,12 +99,16 @@ def test_evaluate_cli_on_a_folder_without_checkpoints(tmp_path, capsys):
 
 
 RENDER_SCRIPT = """
+import sys
 from cnap_jax import rendering
 backend = rendering.select_gl_backend()
 import numpy as np
-model = rendering.mujoco_model("swimmer")
+env_name, root_x = sys.argv[1], float(sys.argv[2])
+model = rendering.mujoco_model(env_name)
+qpos = np.stack([model.qpos0, model.qpos0 + 0.5])
+qpos[:, 0] += root_x
 try:
-    frames = rendering.mujoco_frames("swimmer", np.stack([model.qpos0, model.qpos0 + 0.5]), 64, 48)
+    frames = rendering.mujoco_frames(env_name, qpos, 64, 48)
 except rendering.RenderingUnavailable as error:
     print("UNAVAILABLE", error)
 else:
@@ -113,20 +117,32 @@ else:
 """
 
 
-def test_mujoco_renders_headless_or_says_why(tmp_path):
+def render_in_fresh_process(tmp_path, env_name: str, root_x: float = 0.0) -> np.ndarray:
+    """Frames `[2, 48, 64, 3]` of qpos0 and qpos0 + 0.5, moved by `root_x` along qpos[0]; skips without OpenGL."""
     # A fresh process: MuJoCo reads MUJOCO_GL when it is first imported, and this one has imported it.
     env = {name: value for name, value in os.environ.items() if name != "MUJOCO_GL"}
     result = subprocess.run(
-        [sys.executable, "-c", RENDER_SCRIPT], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+        [sys.executable, "-c", RENDER_SCRIPT, env_name, str(root_x)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120,
     )
     assert result.returncode == 0, result.stderr
     if "UNAVAILABLE" in result.stdout:
         assert "EGL" in result.stdout and "OSMesa" in result.stdout
         pytest.skip(f"no headless OpenGL here: {result.stdout.strip()}")
-    frames = np.load(tmp_path / "frames.npy")
+    return np.load(tmp_path / "frames.npy")
+
+
+def test_mujoco_renders_headless_or_says_why(tmp_path):
+    frames = render_in_fresh_process(tmp_path, "swimmer")
     assert frames.shape == (2, 48, 64, 3) and frames.dtype == np.uint8
     assert frames[0].std() > 10, "a blank frame"
     assert np.abs(frames[0].astype(int) - frames[1]).mean() > 1, "moving the joints should change the picture"
+
+
+def test_the_floor_is_drawn_under_a_runner_far_from_the_start(tmp_path):
+    # 80 m out, beyond brax's 40 m floor plane; the checkerboard should still fill the frame's bottom.
+    frames = render_in_fresh_process(tmp_path, "halfcheetah", root_x=80.0)
+    assert frames[0, 36:].std() > 40, "no floor under the half-cheetah"
 
 
 @pytest.mark.slow
