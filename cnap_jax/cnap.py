@@ -165,16 +165,14 @@ class CNAPNetwork(nn.Module):
         z = self.encoder(obs)
         levels = [z[None]]  # level l: [K^l, k]
         level_one_hots = []  # level l >= 1: [K^l, D, N], the action that led to each node
+        edge_latents = []  # level l < d: [K^l, K, H]
         for level_key in jax.random.split(key, tree.depth):
             children, one_hots = self.expand(levels[-1], level_key)
             levels.append(children.reshape(-1, self.embedding_size))
             level_one_hots.append(one_hots.reshape((-1,) + one_hots.shape[2:]))
-        edge_latents = []
-        for one_hots in level_one_hots:
             # Edge inputs are [action one-hots, gamma]; gamma is shared by a parent's K edges.
-            parents_one_hots = one_hots.reshape(-1, K, one_hots.shape[1] * one_hots.shape[2])
-            gamma = jnp.full((parents_one_hots.shape[0], 1), tree.gamma)
-            edge_latents.append(self.edge_projection(gamma, parents_one_hots))
+            gamma = jnp.full((one_hots.shape[0], 1), tree.gamma)
+            edge_latents.append(self.edge_projection(gamma, one_hots.reshape(one_hots.shape[:2] + (-1,))))
 
         root_actions = jnp.argmax(level_one_hots[0], axis=-1)  # [K, D]
         same_action = jnp.all(root_actions[:, None] == root_actions[None], axis=-1)

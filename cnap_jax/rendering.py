@@ -86,7 +86,7 @@ def mujoco_frames(env_name: str, qpos: np.ndarray, width: int, height: int) -> n
     model = mujoco_model(env_name)
     # A plane collides as if infinite but is drawn at its size, and a fast runner leaves
     # brax's 40 m floor within an episode; drawn larger, the floor stays under it.
-    # Its texture repeats so many times over the plane, so those grow with it.
+    # A non-uniform texture repeats a fixed number of times over the plane: scale that too.
     for plane in np.flatnonzero(model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE):
         growth = np.maximum(RENDERED_PLANE_HALF_SIZE / model.geom_size[plane, :2], 1.0)
         model.geom_size[plane, :2] *= growth
