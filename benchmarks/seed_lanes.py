@@ -4,9 +4,12 @@ The paper's regime (2048 transitions per update from 32 envs x 64 steps, 10 epoc
 minibatches of 64) is latency-bound on a GPU: each update is 64 sequential env steps and
 320 sequential minibatch steps on tiny arrays. This measures how the rate of one program
 (all seeds in one `jax.vmap`, as the CLI trains them) grows with the number of seeds, which
-says how many runs one program can hold before the GPU is busy.
+says how many runs one program can hold before the GPU is busy. With `--lane-samplers`,
+each program trains those samplers side by side (the seeds split among them), as
+`experiments/mujoco.py` trains a figure's four samplers.
 
   python benchmarks/seed_lanes.py --env humanoid --agent cnap --seeds 5 20
+  python benchmarks/seed_lanes.py --seeds 20 --lane-samplers manual_gaussian learned_gaussian reuse_policy learned_sampling
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ class Args:
     """ppo (the baseline) or cnap."""
     sampler: str = "manual_gaussian"
     """CNAP neighbour sampler."""
+    lane_samplers: tuple[str, ...] = ()
+    """CNAP: samplers trained side by side in each program instead of --sampler alone."""
     seeds: tuple[int, ...] = (5, 20)
     """Numbers of seeds to time, one program each."""
     num_envs: int = 32
@@ -56,9 +61,10 @@ def steps_per_second(args: Args, num_seeds: int) -> dict:
         args.env, args.agent, args.sampler, args.num_envs, args.unroll_length, args.num_epochs, args.num_minibatches,
         args.updates, num_seeds=num_seeds,
     )
+    config = dataclasses.replace(config, agent=dataclasses.replace(config.agent, lane_samplers=args.lane_samplers))
     trainer = make_train(config)
     keys = jax.random.split(jax.random.PRNGKey(0), num_seeds)
-    states = jax.block_until_ready(jax.jit(vmap_seeds(trainer.init))(keys))
+    states = jax.block_until_ready(jax.jit(trainer.init_seeds)(keys))
     run = jax.jit(vmap_seeds(functools.partial(trainer.run, num_updates=args.updates)))
     compile_start = time.perf_counter()
     states, _ = jax.block_until_ready(run(states))
@@ -68,7 +74,7 @@ def steps_per_second(args: Args, num_seeds: int) -> dict:
     seconds = time.perf_counter() - start
     device = jax.devices()[0]
     return {
-        "env": args.env, "agent": args.agent, "sampler": args.sampler, "seeds": num_seeds,
+        "env": args.env, "agent": args.agent, "samplers": config.agent.samplers, "seeds": num_seeds,
         "env_steps_per_second": args.updates * config.ppo.batch_size * num_seeds / seconds,
         "seconds_per_update": seconds / args.updates,
         "first_call_seconds": first_call_seconds,

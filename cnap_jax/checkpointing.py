@@ -88,11 +88,12 @@ def config_from_json(data: dict, cls: type = TrainConfig) -> Any:
     if unknown:
         raise CheckpointError(f"the saved configuration has fields this version does not know: {', '.join(unknown)}.")
     hints = typing.get_type_hints(cls)
-    values = {
-        name: config_from_json(value, hints[name]) if dataclasses.is_dataclass(hints[name]) else value
-        for name, value in data.items()
-    }
-    return cls(**values)
+    def field_value(name: str, value: Any) -> Any:
+        if dataclasses.is_dataclass(hints[name]):
+            return config_from_json(value, hints[name])
+        return tuple(value) if isinstance(value, list) else value  # JSON has no tuples; configs hash.
+
+    return cls(**{name: field_value(name, value) for name, value in data.items()})
 
 
 def _flatten(data: dict, prefix: str = "") -> dict[str, Any]:

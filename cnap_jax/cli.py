@@ -78,6 +78,8 @@ class TrainArgs:
     """CNAP executor: erdos_renyi (CNAP-R) or binary (CNAP-B); default: the preset's."""
     sampler: str | None = None
     """CNAP neighbour sampler: expand_all, manual_gaussian, learned_gaussian, reuse_policy, learned_sampling, uniform."""
+    lane_samplers: tuple[str, ...] | None = None
+    """CNAP: several samplers trained side by side in one program, --seeds split evenly among them in this order (replaces --sampler)."""
     neighbours: int | None = None
     """CNAP: K, actions expanded per tree node; default: the preset's."""
     gnn_steps: int | None = None
@@ -129,6 +131,7 @@ def config_from_args(args: TrainArgs) -> TrainConfig:
         "num_bins": args.bins,
         "executor": args.executor,
         "sampler": args.sampler,
+        "lane_samplers": args.lane_samplers,
         "num_neighbours": args.neighbours,
         "gnn_steps": args.gnn_steps,
         "transition_coef": args.transition_coef,
@@ -292,6 +295,7 @@ def train_run(
       NonFiniteError: the NaN guard stopped training.
     """
     config = trainer.config
+    lanes = config.seeds_by_sampler() if len(config.agent.samplers) > 1 else {}  # Reported apart.
     run_dir = Path(run_dir).absolute()
     run_dir.mkdir(parents=True, exist_ok=True)
     if resume is None:
@@ -302,7 +306,7 @@ def train_run(
     logger = RunLogger(run_dir, config, None if resume is None else resume.step, wandb_project)
     try:
         if resume is None:
-            init = jax.jit(vmap_seeds(trainer.init), in_shardings=layout.per_seed, out_shardings=layout.states)
+            init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
             states = init(keys)
             checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
         else:
@@ -315,6 +319,9 @@ def train_run(
         )
         for mode, mode_returns in returns.items():
             print(format_summary(mode, mode_returns))
+        for sampler, seeds in lanes.items():
+            for mode, mode_returns in returns.items():
+                print(f"{sampler}: {format_summary(mode, mode_returns[seeds])}")
         logger.log_eval(returns, config.ppo.num_updates)
     finally:
         checkpointer.close()
@@ -323,14 +330,20 @@ def train_run(
     _write_atomically(
         run_dir / "eval.json",
         json.dumps(
-            {**{mode: summarize(r) for mode, r in returns.items()}, "train_seconds": train_seconds, "jax": jax.__version__,
-             "device": jax.devices()[0].device_kind},
+            {**{mode: summarize(r) for mode, r in returns.items()},
+             **({"lanes": {sampler: {mode: summarize(r[seeds]) for mode, r in returns.items()} for sampler, seeds in lanes.items()}}
+                if lanes else {}),
+             "train_seconds": train_seconds, "jax": jax.__version__, "device": jax.devices()[0].device_kind},
             indent=2,
         ),
     )
     metrics = read_metrics(run_dir)
+    label, steps, returns_per_update = (
+        paper_label(config.agent.kind, config.agent.executor), metrics["train/env_steps"][0], metrics["train/episode_return"]
+    )
+    curves = {f"{label} {sampler}": (steps, returns_per_update[seeds]) for sampler, seeds in lanes.items()}
     plot_learning_curves(
-        {paper_label(config.agent.kind, config.agent.executor): (metrics["train/env_steps"][0], metrics["train/episode_return"])},
+        curves or {label: (steps, returns_per_update)},
         run_dir / "learning_curve.png",
         title=config.env,
     )

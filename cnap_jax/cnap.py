@@ -46,8 +46,8 @@ class TreeSpec:
     """K, children per node (N^D for expand_all)."""
     depth: int
     """d, tree depth, which is also the number of processor rounds."""
-    sampler: str
-    """Name in `samplers.SAMPLERS`."""
+    samplers: tuple[str, ...]
+    """Names in `samplers.SAMPLERS`: one, or several trained side by side as lanes (see `CNAPNetwork`)."""
     gumbel_temperature: float
     """Softmax temperature of the Gumbel samplers."""
     gamma: float
@@ -97,7 +97,15 @@ class Transition(nn.Module):
 
 
 class CNAPNetwork(nn.Module):
-    """All trainable parts of CNAP; the processor's parameters come in frozen."""
+    """All trainable parts of CNAP; the processor's parameters come in frozen.
+
+    With several samplers (sampler lanes), the network holds every sampler's layers and a
+    variable `lanes/sampler_choice` `[L]`, the one-hot of the sampler this copy of the
+    parameters plans with. Every sampler draws from the same keys and the chosen one's draw
+    is kept: outputs and gradients are those of a network with that sampler alone, and the
+    other samplers' layers get zero gradients. Parameters vmapped over seeds can then train
+    L samplers in one program, each seed with its own choice (`CNAPAgent.init`'s `lane`).
+    """
 
     tree: TreeSpec
     hidden_size: int
@@ -113,32 +121,34 @@ class CNAPNetwork(nn.Module):
         self.node_projection = nn.Dense(self.executor_hidden_size)
         self.edge_projection = SharedInputDense(self.executor_hidden_size, shared_first=False)
         self.output_projection = nn.Dense(self.embedding_size)
-        if tree.sampler == "learned_gaussian":
+        if "learned_gaussian" in tree.samplers:
             self.sampler_mean = nn.Dense(tree.action_dim)
             self.sampler_std = nn.Dense(tree.action_dim)
-        if tree.sampler == "learned_sampling":
+        if "learned_sampling" in tree.samplers:
             self.sampler_logits = nn.Dense(tree.action_dim * tree.num_bins)
+        if len(tree.samplers) > 1:
+            self.sampler_choice = self.variable("lanes", "sampler_choice", lambda: jax.nn.one_hot(0, len(tree.samplers)))
 
     def next_embedding(self, z: jax.Array, one_hots: jax.Array) -> jax.Array:
         """The children z' = z + T(z, a) `[P, K, k]` of embeddings `[P, k]` along actions `[P, K, D, N]`."""
         flat_actions = one_hots.reshape(one_hots.shape[:-2] + (-1,))
         return z[:, None] + self.transition(z, flat_actions)
 
-    def sampler_inputs(self, z: jax.Array) -> dict[str, jax.Array]:
-        """The distribution parameters the sampler reads at nodes with embeddings `[P, k]`."""
+    def sampler_inputs(self, sampler: str, z: jax.Array) -> dict[str, jax.Array]:
+        """The distribution parameters `sampler` reads at nodes with embeddings `[P, k]`."""
         tree = self.tree
         bins = tree.num_bins
         num_nodes = z.shape[0]
         temperature = jnp.full((num_nodes,), tree.gumbel_temperature)
-        if tree.sampler == "learned_gaussian":
+        if sampler == "learned_gaussian":
             # Centred on the middle bin with a spread of N/4 at initialization, as Manual-Gaussian.
             mean = (bins - 1) / 2 * (1.0 + jnp.tanh(self.sampler_mean(z)))
             std = bins / 4 * jax.nn.softplus(self.sampler_std(z) + 0.5413) + 1e-3
             return {"mean": mean, "std": std}
-        if tree.sampler == "learned_sampling":
+        if sampler == "learned_sampling":
             logits = self.sampler_logits(z).reshape(num_nodes, tree.action_dim, bins)
             return {"logits": logits, "temperature": temperature}
-        if tree.sampler == "reuse_policy":
+        if sampler == "reuse_policy":
             # The policy head with the executor's output zeroed, as the paper does.
             logits, _ = self.heads(jnp.concatenate([z, jnp.zeros_like(z)], axis=-1))
             return {"logits": logits, "temperature": temperature}
@@ -147,14 +157,21 @@ class CNAPNetwork(nn.Module):
     def expand(self, parents: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         """The children `[P, K, k]` of nodes `[P, k]` and their actions' one-hots `[P, K, D, N]`."""
         tree = self.tree
-        sampler = functools.partial(
-            samplers.SAMPLERS[tree.sampler],
-            num_neighbours=tree.num_neighbours,
-            action_dim=tree.action_dim,
-            num_bins=tree.num_bins,
-        )
         node_keys = jax.random.split(key, parents.shape[0])
-        one_hots = jax.vmap(sampler)(node_keys, self.sampler_inputs(parents))
+        draws = []
+        for name in tree.samplers:
+            sampler = functools.partial(
+                samplers.SAMPLERS[name],
+                num_neighbours=tree.num_neighbours,
+                action_dim=tree.action_dim,
+                num_bins=tree.num_bins,
+            )
+            draws.append(jax.vmap(sampler)(node_keys, self.sampler_inputs(name, parents)))
+        one_hots = draws[0]
+        if len(draws) > 1:
+            # Weights of exactly 1 and 0: the sum is the chosen draw, bit for bit.
+            choice = jax.lax.stop_gradient(self.sampler_choice.value)
+            one_hots = sum(weight * draw for weight, draw in zip(choice, draws))
         children = self.next_embedding(parents, one_hots)
         return children, one_hots
 
@@ -271,9 +288,14 @@ class CNAPAgent:
     transition_hinge: float
     transition_sigma: float
 
-    def init(self, key: jax.Array, observation_size: int) -> Params:
+    def init(self, key: jax.Array, observation_size: int, lane: jax.Array | int = 0) -> Params:
+        """Parameters that plan with sampler `network.tree.samplers[lane]`."""
         params_key, tree_key = jax.random.split(key)
-        return self.network.init(params_key, jnp.zeros((observation_size,), jnp.float32), tree_key)
+        params = self.network.init(params_key, jnp.zeros((observation_size,), jnp.float32), tree_key)
+        num_lanes = len(self.network.tree.samplers)
+        if num_lanes > 1:
+            params = {**params, "lanes": {"sampler_choice": jax.nn.one_hot(lane, num_lanes)}}
+        return params
 
     def apply(self, params: Params, obs: jax.Array, key: jax.Array) -> AgentOutput:
         planning_tree = self.network.apply(params, obs, key, method=CNAPNetwork.grow_tree)

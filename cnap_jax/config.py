@@ -10,6 +10,8 @@ import dataclasses
 import math
 from pathlib import Path
 
+import numpy as np
+
 AGENTS = ("ppo", "cnap")
 EXECUTORS = ("erdos_renyi", "binary")
 SAMPLERS = ("expand_all", "manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling", "uniform")
@@ -100,6 +102,8 @@ class AgentConfig:
     """CNAP: pre-trained executor, 'erdos_renyi' (CNAP-R), 'binary' (CNAP-B), or the directory of one."""
     sampler: str = "manual_gaussian"
     """CNAP: neighbour sampler (expand_all, manual_gaussian, learned_gaussian, reuse_policy, learned_sampling, uniform)."""
+    lane_samplers: tuple[str, ...] = ()
+    """CNAP: if given, these samplers (not expand_all) train side by side in one program and `sampler` is unused; the seeds are split into equal consecutive blocks, one per sampler (see `samplers`)."""
     num_neighbours: int = 10
     """CNAP: K, actions expanded per tree node (expand_all always expands all N^D)."""
     gnn_steps: int = 1
@@ -123,9 +127,19 @@ class AgentConfig:
     pretrain_minibatch_size: int = 1024
     """CNAP: minibatch size of that pre-training."""
 
+    @property
+    def samplers(self) -> tuple[str, ...]:
+        """The samplers trained: `lane_samplers`, or `sampler` alone."""
+        return self.lane_samplers or (self.sampler,)
+
     def tree_width(self, action_dim: int) -> int:
         """K, or N^D for expand_all."""
-        return self.num_bins**action_dim if self.sampler == "expand_all" else self.num_neighbours
+        return self.num_bins**action_dim if self.samplers == ("expand_all",) else self.num_neighbours
+
+
+def seed_lanes(num_seeds: int, num_lanes: int) -> np.ndarray:
+    """`[S]` int32, the lane of each seed: `num_lanes` equal blocks of consecutive seeds."""
+    return np.arange(num_seeds, dtype=np.int32) // (num_seeds // num_lanes)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,6 +163,11 @@ class TrainConfig:
     eval_episodes: int = 100
     """Episodes per seed in the final evaluation."""
 
+    def seeds_by_sampler(self) -> dict[str, np.ndarray]:
+        """The seed indices of each of `agent.samplers`, in order (every seed for a single sampler)."""
+        lanes = seed_lanes(self.num_seeds, len(self.agent.samplers))
+        return {name: np.flatnonzero(lanes == lane) for lane, name in enumerate(self.agent.samplers)}
+
 
 def validate(config: TrainConfig) -> None:
     """Raises ConfigError naming the first invalid field."""
@@ -163,6 +182,18 @@ def validate(config: TrainConfig) -> None:
             f"got {config.agent.executor!r}.",
         ),
         (config.agent.sampler in SAMPLERS, f"agent.sampler must be one of {', '.join(SAMPLERS)}; got {config.agent.sampler!r}."),
+        (
+            all(name in SAMPLERS and name != "expand_all" for name in config.agent.lane_samplers),
+            f"agent.lane_samplers must be samplers other than expand_all (whose K differs); got {config.agent.lane_samplers}.",
+        ),
+        (
+            not config.agent.lane_samplers or (len(config.agent.lane_samplers) >= 2 and config.agent.kind == "cnap"),
+            f"agent.lane_samplers needs the cnap agent and at least two samplers; got {config.agent.lane_samplers}.",
+        ),
+        (
+            config.num_seeds % len(config.agent.samplers) == 0,
+            f"num_seeds ({config.num_seeds}) must be a multiple of the {len(config.agent.samplers)} lane samplers.",
+        ),
         (config.agent.num_neighbours >= 1, f"agent.num_neighbours must be positive; got {config.agent.num_neighbours}."),
         (1 <= config.agent.gnn_steps <= 3, f"agent.gnn_steps must be 1, 2 or 3; got {config.agent.gnn_steps}."),
         (config.agent.transition_coef >= 0, f"agent.transition_coef must be non-negative; got {config.agent.transition_coef}."),

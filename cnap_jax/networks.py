@@ -2,7 +2,8 @@
 
 An agent is a pair of pure functions over one unbatched observation, vmapped by the caller:
 
-* `init(key, observation_size) -> params`
+* `init(key, observation_size, lane) -> params` (`lane`: which of the agent's variants
+  these parameters are, for agents that train several side by side; see `CNAPNetwork`)
 * `apply(params, obs [O], key) -> AgentOutput(logits [D, N], value [], aux)`
 
 plus `auxiliary_loss`, a term added to the PPO loss (CNAP's transition model loss; zero
@@ -44,7 +45,7 @@ class AgentOutput:
 class Agent(Protocol):
     """The interface shared by the PPO Baseline and CNAP."""
 
-    def init(self, key: jax.Array, observation_size: int) -> Params: ...
+    def init(self, key: jax.Array, observation_size: int, lane: jax.Array | int = 0) -> Params: ...
 
     def apply(self, params: Params, obs: jax.Array, key: jax.Array) -> AgentOutput: ...
 
@@ -126,7 +127,8 @@ class BaselineAgent:
     def network(self) -> BaselineNetwork:
         return BaselineNetwork(self.action_dim, self.num_bins, self.hidden_size, self.embedding_size)
 
-    def init(self, key: jax.Array, observation_size: int) -> Params:
+    def init(self, key: jax.Array, observation_size: int, lane: jax.Array | int = 0) -> Params:
+        del lane  # One variant.
         return self.network.init(key, jnp.zeros((observation_size,), jnp.float32))
 
     def apply(self, params: Params, obs: jax.Array, key: jax.Array) -> AgentOutput:

@@ -101,7 +101,7 @@ class Layout:
 def make_layout(trainer: Trainer, keys: jax.Array, mesh: Mesh, mode: str) -> Layout:
     """The layout of the training program that starts from the seed keys `keys [S]`."""
     check_divisible(trainer, mesh, mode)
-    states = jax.eval_shape(vmap_seeds(trainer.init), keys)
+    states = jax.eval_shape(trainer.init_seeds, keys)
     per_seed = NamedSharding(mesh, PartitionSpec(DEVICE_AXIS) if mode == "seeds" else PartitionSpec())
     return Layout(states=state_shardings(states, mesh, mode), per_seed=per_seed)
 
@@ -114,7 +114,7 @@ def parallel_functions(
     Metrics come back replicated in `data` mode and split by seed in `seeds` mode.
     """
     layout = make_layout(trainer, keys, mesh, mode)
-    parallel_init = jax.jit(vmap_seeds(trainer.init), in_shardings=layout.per_seed, out_shardings=layout.states)
+    parallel_init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
     parallel_run = jax.jit(
         vmap_seeds(lambda s: trainer.run(s, num_updates)),
         in_shardings=(layout.states,),

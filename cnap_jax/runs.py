@@ -21,7 +21,7 @@ from cnap_jax.checkpointing import restore_latest
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import act, record_episode
-from cnap_jax.train import TrainState, Trainer, make_train, vmap_seeds
+from cnap_jax.train import TrainState, Trainer, make_train
 
 
 def train_keys(config: TrainConfig) -> jax.Array:
@@ -42,7 +42,7 @@ def trainer_for(config: TrainConfig) -> Trainer:
 
 def abstract_train_state(config: TrainConfig) -> TrainState:
     """The shapes and dtypes of the train state of all seeds `[S, ...]`, without computing it."""
-    return jax.eval_shape(vmap_seeds(trainer_for(config).init), train_keys(config))
+    return jax.eval_shape(trainer_for(config).init_seeds, train_keys(config))
 
 
 @dataclasses.dataclass(frozen=True)

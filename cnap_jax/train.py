@@ -6,8 +6,9 @@ Each scan body is a top-level function so that a test can call it alone:
 * `minibatch_step`: one gradient step on a minibatch.
 * `train_iteration`: one rollout, GAE, then epochs x minibatches of updates.
 
-`Trainer.train(key)` scans `train_iteration`; `vmap_seeds(trainer.train)(keys)` trains
-several seeds in one compiled program.
+`Trainer.train(key)` scans `train_iteration`; `trainer.train_seeds(keys)` trains several
+seeds in one compiled program (`vmap_seeds`), each in its sampler lane when the config
+trains several samplers side by side.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import optax
 
 from cnap_jax import distributions
 from cnap_jax.cnap import CNAPAgent, CNAPNetwork, TreeSpec
-from cnap_jax.config import EXECUTORS, ConfigError, NormalizationConfig, TrainConfig, validate
+from cnap_jax.config import EXECUTORS, ConfigError, NormalizationConfig, TrainConfig, seed_lanes, validate
 from cnap_jax.discretization import bins_to_actions
 from cnap_jax.envs import EnvState, VectorEnv, make_env
 from cnap_jax.executor import load_executor
@@ -143,7 +144,7 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
             embedding_size=agent.embedding_size,
         )
     width = agent.tree_width(action_dim)
-    if agent.sampler == "expand_all" and width > agent.expand_all_limit:
+    if agent.samplers == ("expand_all",) and width > agent.expand_all_limit:
         raise ConfigError(
             f"agent.sampler expand_all would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
             f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose a sampler or raise the limit."
@@ -158,7 +159,7 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
         num_bins=agent.num_bins,
         num_neighbours=width,
         depth=agent.gnn_steps,
-        sampler=agent.sampler,
+        samplers=agent.samplers,
         gumbel_temperature=agent.gumbel_temperature,
         gamma=config.ppo.gamma,
     )
@@ -434,6 +435,14 @@ class Trainer:
     pretrain_env: VectorEnv | None = None
     """`agent.pretrain_episodes` envs for CNAP's transition pre-training, if it is on."""
 
+    def lanes(self, num_seeds: int) -> jax.Array:
+        """`[S]` int32, the lane of each seed: consecutive equal blocks, one per `config.agent.samplers`."""
+        return jnp.asarray(seed_lanes(num_seeds, len(self.config.agent.samplers)))
+
+    def init_seeds(self, keys: jax.Array, pretrained: PretrainedTransition | None = None) -> TrainState:
+        """`init` of every seed `keys [S, 2]`, each in its lane (see `lanes`); `pretrained` leaves `[S, ...]`."""
+        return vmap_seeds(self.init)(keys, pretrained, self.lanes(keys.shape[0]))
+
     def pretrained(self, key: jax.Array) -> PretrainedTransition:
         """What `init(key)` pre-trains on random episodes (needs `agent.pretrain_episodes > 0`).
 
@@ -452,10 +461,18 @@ class Trainer:
             modules={name: params["params"][name] for name in PRETRAINED_MODULES}, obs_stats=obs_stats
         )
 
-    def init(self, key: jax.Array, pretrained: PretrainedTransition | None = None) -> TrainState:
-        """The train state before the first update; `pretrained` skips the pre-training, see `pretrained`."""
+    def init(
+        self, key: jax.Array, pretrained: PretrainedTransition | None = None, lane: jax.Array | int = 0
+    ) -> TrainState:
+        """The train state before the first update.
+
+        Args:
+          key: the seed's key.
+          pretrained: skips the transition pre-training, see `pretrained`.
+          lane: which of `config.agent.samplers` the seed trains (`init_seeds` assigns them).
+        """
         params_key, env_key, run_key, pretrain_key = jax.random.split(key, 4)
-        params = self.agent.init(params_key, self.env.observation_size)
+        params = self.agent.init(params_key, self.env.observation_size, lane)
         env_state = self.env.reset(env_key)
         obs_stats = RunningMeanStd.create((self.env.observation_size,))
         if self.pretrain_env is not None:
@@ -481,8 +498,14 @@ class Trainer:
         )
         return jax.lax.scan(iteration, state, None, num_updates)
 
-    def train(self, key: jax.Array, pretrained: PretrainedTransition | None = None) -> tuple[TrainState, Metrics]:
-        return self.run(self.init(key, pretrained), self.config.ppo.num_updates)
+    def train(
+        self, key: jax.Array, pretrained: PretrainedTransition | None = None, lane: jax.Array | int = 0
+    ) -> tuple[TrainState, Metrics]:
+        return self.run(self.init(key, pretrained, lane), self.config.ppo.num_updates)
+
+    def train_seeds(self, keys: jax.Array, pretrained: PretrainedTransition | None = None) -> tuple[TrainState, Metrics]:
+        """`train` of every seed `keys [S, 2]` in one program, each in its lane (see `lanes`)."""
+        return vmap_seeds(self.train)(keys, pretrained, self.lanes(keys.shape[0]))
 
 
 def make_train(config: TrainConfig) -> Trainer:

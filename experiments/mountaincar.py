@@ -110,7 +110,7 @@ def run_variant(
     if agent.kind == "cnap" and variant.bins not in pretrained:
         pretrained[variant.bins] = jax.jit(vmap_seeds(trainer.pretrained))(keys)
     shared = pretrained.get(variant.bins) if agent.kind == "cnap" else None
-    states, metrics = jax.jit(vmap_seeds(trainer.train))(keys, shared)
+    states, metrics = jax.jit(trainer.train_seeds)(keys, shared)
     training_returns = jax.device_get(metrics["train/episode_return"])
     eval_env = make_env("mountaincar", args.eval_episodes)
     returns = evaluate_seeds(

@@ -10,6 +10,7 @@ import optax
 import pytest
 
 from cnap_jax import samplers
+from cnap_jax.checkpointing import config_from_json, config_to_json
 from cnap_jax.cnap import CNAPAgent, CNAPNetwork, SharedInputDense, TreeSpec, execute_tree
 from cnap_jax.config import SAMPLERS, AgentConfig, ConfigError, PPOConfig, TrainConfig
 from cnap_jax.executor import Processor, init_executor, processor_params_of
@@ -21,7 +22,7 @@ PROCESSOR = processor_params_of(init_executor(jax.random.PRNGKey(0), 50))
 def make_agent(sampler="manual_gaussian", action_dim=2, num_bins=5, num_neighbours=3, depth=2):
     if sampler == "expand_all":
         num_neighbours = num_bins**action_dim
-    tree = TreeSpec(action_dim, num_bins, num_neighbours, depth, sampler, gumbel_temperature=1.0, gamma=0.99)
+    tree = TreeSpec(action_dim, num_bins, num_neighbours, depth, (sampler,), gumbel_temperature=1.0, gamma=0.99)
     network = CNAPNetwork(tree=tree, hidden_size=8, embedding_size=6, transition_hidden_size=8, executor_hidden_size=50)
     return CNAPAgent(network, PROCESSOR, transition_coef=1e-3, transition_hinge=1.0, transition_sigma=0.5)
 
@@ -239,3 +240,39 @@ def test_pretraining_serves_variants_with_other_executor_sampler_and_depth():
 def test_expand_all_over_the_limit_is_refused():
     with pytest.raises(ConfigError, match="expand_all_limit"):
         make_train(cnap_config("expand_all", num_bins=11, expand_all_limit=10))
+
+
+def test_sampler_lanes_train_each_seed_as_its_sampler_alone():
+    samplers_in_lanes = ("manual_gaussian", "learned_sampling")
+    config = dataclasses.replace(cnap_config(lane_samplers=samplers_in_lanes), num_seeds=2)
+    assert {name: list(seeds) for name, seeds in config.seeds_by_sampler().items()} == {"manual_gaussian": [0], "learned_sampling": [1]}
+    assert config_from_json(config_to_json(config)) == config  # Tuples survive the run folder's JSON.
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    lanes = make_train(config)
+    initial = jax.jit(lanes.init_seeds)(keys)
+    trained, metrics = jax.jit(lanes.train_seeds)(keys)
+    np.testing.assert_array_equal(trained.params["lanes"]["sampler_choice"], [[1.0, 0.0], [0.0, 1.0]])
+    # The manual-Gaussian seed never used the learned sampler: its layer got no update.
+    np.testing.assert_array_equal(
+        trained.params["params"]["sampler_logits"]["kernel"][0], initial.params["params"]["sampler_logits"]["kernel"][0]
+    )
+    for seed, sampler in enumerate(samplers_in_lanes):
+        alone_state, alone_metrics = jax.jit(make_train(cnap_config(sampler)).train)(keys[seed])
+        for path, leaf in jax.tree_util.tree_leaves_with_path(alone_state.params):
+            lane_leaf = functools.reduce(lambda tree, entry: tree[entry.key], path, trained.params)[seed]
+            np.testing.assert_allclose(lane_leaf, leaf, rtol=1e-4, atol=1e-6, err_msg=f"{sampler}: {path}")
+        np.testing.assert_allclose(metrics["loss/total"][seed], alone_metrics["loss/total"], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        (dict(lane_samplers=("manual_gaussian", "expand_all")), "other than expand_all"),
+        (dict(lane_samplers=("manual_gaussian",)), "at least two"),
+        (dict(kind="ppo", lane_samplers=("manual_gaussian", "uniform")), "cnap agent"),
+        (dict(lane_samplers=("manual_gaussian", "uniform", "reuse_policy")), "multiple of the 3"),
+    ],
+)
+def test_bad_sampler_lanes_are_refused(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        make_train(dataclasses.replace(cnap_config(**changes), num_seeds=2))
