@@ -22,7 +22,7 @@ import tyro  # noqa: E402
 from cnap_jax.checkpointing import CheckpointError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
 from cnap_jax.evaluation import evaluate_seeds, format_summary  # noqa: E402
-from cnap_jax.runs import eval_keys, load_run, record_first_seed_episode  # noqa: E402
+from cnap_jax.runs import eval_keys, load_run, record_seed_episode  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.video is None and args.frames is None:
         return 0
-    states, episode_return = record_first_seed_episode(run, greedy=not args.sampled)
+    states, episode_return = record_seed_episode(run, greedy=not args.sampled)
     try:
         frames = rendering.episode_frames(config.env, states, args.width, args.height)
         print(f"recorded one {mode} episode of seed 0: {len(frames)} frames, return {episode_return:.2f}")

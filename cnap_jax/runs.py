@@ -79,12 +79,12 @@ def load_run(run_dir: Path | str) -> TrainedRun:
     return TrainedRun(run_dir=run_dir, trainer=trainer_for(checkpoint.config), state=checkpoint.state, step=checkpoint.step)
 
 
-def record_first_seed_episode(run: TrainedRun, greedy: bool) -> tuple[Any, float]:
-    """`evaluation.record_episode` for the run's first seed, with its first evaluation key."""
+def record_seed_episode(run: TrainedRun, greedy: bool, seed_index: int = 0) -> tuple[Any, float]:
+    """`evaluation.record_episode` for one seed of the run (default: the first), with its evaluation key."""
     config = run.config
-    params, obs_stats = jax.tree.map(lambda leaf: leaf[0], (run.state.params, run.state.obs_stats))
+    params, obs_stats = jax.tree.map(lambda leaf: leaf[seed_index], (run.state.params, run.state.obs_stats))
     return record_episode(
-        run.trainer.agent, params, obs_stats, eval_keys(config)[0], env=make_env(config.env, 1, config.episode_length),
+        run.trainer.agent, params, obs_stats, eval_keys(config)[seed_index], env=make_env(config.env, 1, config.episode_length),
         config=config, greedy=greedy,
     )
 

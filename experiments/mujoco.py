@@ -1,8 +1,10 @@
 """MuJoCo figures of the paper (Figures 4 and 5) and the appendix's frames, ours.
 
-Every curve is one run folder of `python -m cnap_jax.train` (all seeds of a run in one
+Every curve comes from a run folder of `python -m cnap_jax.train` (all seeds of a run in one
 `jax.vmap`), so that a run cut short by a device call's time limit resumes from its newest
-checkpoint when the command is repeated. The paper's regime (PPO on 1e6 env steps, 2048
+checkpoint when the command is repeated. An env's four samplers train as lanes of one run,
+`ENV-lanes` (4 x --seeds seeds, `--lane-samplers`): one program instead of four processes
+time-sharing the GPU (`--no-sampler-lanes` trains one run per sampler). The paper's regime (PPO on 1e6 env steps, 2048
 transitions per rollout, 10 epochs x 32 minibatches; N = 11, K = 10, 1 GNN step) is kept,
 except that the 2048 transitions come from `--num-envs` parallel environments of
 2048 / num-envs steps each instead of one environment's 2048 steps.
@@ -50,6 +52,10 @@ ROLLOUT_TRANSITIONS = 2048
 """The paper's transitions per PPO update (one env's 2048-step rollout there)."""
 
 
+LANES = "lanes"
+"""The run of an env's samplers trained side by side (`ENV-lanes`)."""
+
+
 def agents_of(env: str) -> tuple[str, ...]:
     """'ppo' and the samplers of the paper's figure for `env` (Swimmer's 11^2 actions also expand all)."""
     return ("ppo",) + SAMPLERS + (("expand_all",) if env == "swimmer" else ())
@@ -75,6 +81,8 @@ class Args:
     """Environment steps per seed."""
     eval_episodes: int = 20
     """Evaluation episodes per seed after training."""
+    sampler_lanes: bool = True
+    """Train an env's selected samplers (but expand-all, whose K differs) as lanes of one run."""
     jobs: int = 1
     """Runs trained at once, each in its own process (on one GPU they share it)."""
     time_limit: float | None = None
@@ -85,7 +93,7 @@ class Args:
     """Folder that receives tables, curves and frames."""
 
 
-def selected_runs(args: Args) -> list[tuple[str, str]]:
+def selected_agents(args: Args) -> list[tuple[str, str]]:
     """(env, agent) pairs, in figure order."""
     envs = [env for figure in args.figures for env in FIGURES[figure]]
     unknown = set(args.envs) - set(envs)
@@ -93,6 +101,23 @@ def selected_runs(args: Args) -> list[tuple[str, str]]:
         raise SystemExit(f"error: --envs {sorted(unknown)} are not in figures {args.figures} ({', '.join(envs)}).")
     return [(env, agent) for env in envs if not args.envs or env in args.envs for agent in agents_of(env)
             if not args.agents or agent in args.agents]
+
+
+def lane_samplers(args: Args, env: str) -> tuple[str, ...]:
+    """The selected samplers of `env` that train as lanes of `ENV-lanes` (none unless two or more)."""
+    samplers = tuple(agent for run_env, agent in selected_agents(args) if run_env == env and agent in SAMPLERS)
+    return samplers if args.sampler_lanes and len(samplers) > 1 else ()
+
+
+def selected_runs(args: Args) -> list[tuple[str, str]]:
+    """(env, agent) pairs of the run folders to train, in figure order; `LANES` stands for the lanes run."""
+    runs = []
+    for env, agent in selected_agents(args):
+        if agent not in lane_samplers(args, env):
+            runs.append((env, agent))
+        elif (env, LANES) not in runs:
+            runs.append((env, LANES))
+    return runs
 
 
 def run_name(env: str, agent: str) -> str:
@@ -116,7 +141,11 @@ def train_command(args: Args, env: str, agent: str) -> list[str] | None:
         "--num-envs", str(args.num_envs), "--unroll-length", str(ROLLOUT_TRANSITIONS // args.num_envs),
         "--eval-episodes", str(args.eval_episodes), "--out", str(args.runs_dir), "--name", run_name(env, agent),
     ]
-    if agent != "ppo":
+    if agent == LANES:
+        samplers = lane_samplers(args, env)
+        command[command.index("--seeds") + 1] = str(args.seeds * len(samplers))
+        command += ["--agent", "cnap", "--lane-samplers", *samplers]
+    elif agent != "ppo":
         command += ["--agent", "cnap", "--sampler", agent]
     return command
 
@@ -166,12 +195,68 @@ def final_return(returns: np.ndarray, fraction: float = 0.1) -> np.ndarray:
     return np.where(ended.any(axis=1), np.where(ended, last, 0).sum(axis=1) / np.maximum(ended.sum(axis=1), 1), np.nan)
 
 
+@dataclasses.dataclass(frozen=True)
+class Curve:
+    """One agent's training curves and evaluation, from its run folder or its lanes of `ENV-lanes`."""
+
+    updates: np.ndarray
+    """`[U]` the logged updates."""
+    steps: np.ndarray
+    """`[U]` env steps per seed after each of them."""
+    returns: np.ndarray
+    """`[S, U]` mean training episode return per seed and update."""
+    evaluation: dict
+    """eval.json's `greedy` / `sampled` summaries (empty while unfinished)."""
+    card: str
+    """The device the run trained on."""
+    wall_seconds: float
+    """Every process of the run, summed over the device calls it was spread over."""
+    lanes: int
+    """Agents trained in the same run (their lanes share `wall_seconds`)."""
+
+
+def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
+    """The curves of one run folder by agent (each sampler of a lanes run); {} before its first logged update."""
+    from cnap_jax.checkpointing import config_from_json
+    from cnap_jax.run_logging import read_metrics
+
+    run_dir = args.runs_dir / run_name(env, agent)
+    if not (run_dir / "metrics.csv").exists():
+        return {}
+    metrics = read_metrics(run_dir)
+    if not metrics["update"].size:
+        return {}
+    steps, returns = metrics["train/env_steps"][0], metrics["train/episode_return"]
+    evaluation = json.loads((run_dir / "eval.json").read_text()) if (run_dir / "eval.json").exists() else {}
+    segments = args.runs_dir / f"{run_name(env, agent)}.segments.jsonl"
+    wall = sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()) if segments.exists() else float("nan")
+    card = evaluation.get("device", "n/a")
+    if agent != LANES:
+        return {agent: Curve(metrics["update"], steps, returns, evaluation, card, wall, 1)}
+    lanes = config_from_json(json.loads((run_dir / "config.json").read_text())).seeds_by_sampler()
+    return {
+        sampler: Curve(metrics["update"], steps, returns[seeds], evaluation.get("lanes", {}).get(sampler, {}), card, wall, len(lanes))
+        for sampler, seeds in lanes.items()
+    }
+
+
+def selected_curves(args: Args) -> dict[tuple[str, str], Curve]:
+    """The selected agents' curves in figure order, each from its own run folder or else from its env's lanes run."""
+    selected = selected_agents(args)
+    lanes = {env: curves_of_run(args, env, LANES) for env in dict.fromkeys(env for env, _ in selected)}
+    found = {}
+    for env, agent in selected:
+        curve = curves_of_run(args, env, agent).get(agent) or lanes[env].get(agent)
+        if curve is not None:
+            found[env, agent] = curve
+    return found
+
+
 def report(args: Args) -> None:
     """Writes the table, the per-seed curves CSV and the figures from the run folders that exist."""
     from matplotlib.figure import Figure
 
     from cnap_jax.plotting import draw_curve
-    from cnap_jax.run_logging import read_metrics
 
     args.results_dir.mkdir(parents=True, exist_ok=True)
     curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
@@ -179,34 +264,27 @@ def report(args: Args) -> None:
              "Training return: per seed, the mean episode return over the last 10% of the updates; "
              "mean +- std over seeds. Evaluation: greedy and sampled policy after training, mean +- std "
              "over all episodes of all seeds. Wall seconds: every process of the run (compilation, "
-             "training, checkpoints and evaluation), summed over the device calls it was spread over.", "",
+             "training, checkpoints and evaluation), summed over the device calls it was spread over; "
+             "samplers trained as lanes of one run share it.", "",
              "| env | agent | seeds | env steps | training return | eval greedy | eval sampled | wall seconds | card |",
              "|---|---|---|---|---|---|---|---|---|"]
     with (args.results_dir / "mujoco_curves.csv").open("w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["env", "agent", "seed", "update", "env_steps", "episode_return"])
-        for env, agent in selected_runs(args):
-            run_dir = args.runs_dir / run_name(env, agent)
-            if not (run_dir / "metrics.csv").exists():
-                continue
-            metrics = read_metrics(run_dir)
-            if not metrics["update"].size:  # Stopped before its first chunk was logged.
-                continue
-            steps, returns = metrics["train/env_steps"][0], metrics["train/episode_return"]
-            curves[env, agent] = steps, returns
-            for seed in range(returns.shape[0]):
-                for update, step, value in zip(metrics["update"], steps, returns[seed]):
+        for (env, agent), curve in selected_curves(args).items():
+            curves[env, agent] = curve.steps, curve.returns
+            for seed in range(curve.returns.shape[0]):
+                for update, step, value in zip(curve.updates, curve.steps, curve.returns[seed]):
                     writer.writerow([env, agent, seed, update, int(step), f"{value:.4f}"])
-            evaluation = json.loads((run_dir / "eval.json").read_text()) if (run_dir / "eval.json").exists() else {}
-            summary = lambda mode: f"{evaluation[mode]['mean']:.1f} +- {evaluation[mode]['std']:.1f}" if mode in evaluation else "unfinished"  # noqa: E731
-            final = final_return(returns)
-            card = evaluation.get("device", "n/a")
-            segments = args.runs_dir / f"{run_name(env, agent)}.segments.jsonl"
-            wall = sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()) if segments.exists() else float("nan")
+            summary = lambda mode: (  # noqa: E731
+                f"{curve.evaluation[mode]['mean']:.1f} +- {curve.evaluation[mode]['std']:.1f}" if mode in curve.evaluation else "unfinished"
+            )
+            final = final_return(curve.returns)
+            wall = f"{curve.wall_seconds:.0f}" + (f" ({curve.lanes} lanes)" if curve.lanes > 1 else "")
             lines.append(
-                f"| {env} | {'PPO' if agent == 'ppo' else 'CNAP ' + SAMPLER_TITLES[agent]} | {returns.shape[0]} | "
-                f"{int(steps[-1]):,} | {final.mean():.1f} +- {final.std():.1f} | {summary('greedy')} | {summary('sampled')} | "
-                f"{wall:.0f} | {card} |"
+                f"| {env} | {'PPO' if agent == 'ppo' else 'CNAP ' + SAMPLER_TITLES[agent]} | {curve.returns.shape[0]} | "
+                f"{int(curve.steps[-1]):,} | {final.mean():.1f} +- {final.std():.1f} | {summary('greedy')} | "
+                f"{summary('sampled')} | {wall} | {curve.card} |"
             )
     (args.results_dir / "mujoco.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -243,19 +321,21 @@ def frames(args: Args) -> None:
     rendering.select_gl_backend()  # Before mujoco is imported.
     from matplotlib.figure import Figure
 
-    from cnap_jax.runs import load_run, record_first_seed_episode
+    from cnap_jax.runs import load_run, record_seed_episode
 
     args.results_dir.mkdir(parents=True, exist_ok=True)
     for env in (env for figure in args.figures for env in FIGURES[figure] if not args.envs or env in args.envs):
         rows = []
         for agent, label in (("ppo", "PPO"), ("manual_gaussian", "CNAP (Manual-Gaussian)")):
-            run_dir = args.runs_dir / run_name(env, agent)
-            if not (run_dir / "checkpoints").exists():
+            candidates = (agent, LANES) if agent in SAMPLERS else (agent,)
+            found = [name for name in candidates if (args.runs_dir / run_name(env, name) / "checkpoints").exists()]
+            if not found:
                 continue
-            run = load_run(run_dir)
-            states, episode_return = record_first_seed_episode(run, greedy=True)
+            run = load_run(args.runs_dir / run_name(env, found[0]))
+            seed = int(run.config.seeds_by_sampler().get(agent, [0])[0])  # The agent's first seed in a lanes run.
+            states, episode_return = record_seed_episode(run, greedy=True, seed_index=seed)
             episode = rendering.episode_frames(env, states)
-            title = f"{label}: seed 0 after {run.step} updates, return {episode_return:.1f} over {len(episode)} steps"
+            title = f"{label}: seed {seed} after {run.step} updates, return {episode_return:.1f} over {len(episode)} steps"
             rows.append((title, rendering.frame_strip(episode)))
         if not rows:
             continue

@@ -1,0 +1,68 @@
+"""`experiments/mujoco.py`: which runs it trains, and how its report reads a lanes run."""
+
+import csv
+import dataclasses
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from cnap_jax.checkpointing import config_to_json
+from cnap_jax.config import AgentConfig, TrainConfig
+
+EXPERIMENTS = Path(__file__).parents[1] / "experiments"
+FOUR_SAMPLERS = ("manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling")
+
+
+def load_mujoco_script():
+    """The script under another module name, so that it does not stand for the mujoco package."""
+    sys.path.insert(0, str(EXPERIMENTS))  # For its `import script_path`, which takes the folder out again.
+    spec = importlib.util.spec_from_file_location("mujoco_experiments", EXPERIMENTS / "mujoco.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # Its dataclasses look their module up there.
+    spec.loader.exec_module(module)
+    return module
+
+
+def write_run(run_dir: Path, config: TrainConfig, evaluation: dict) -> None:
+    """A finished run folder: config, two logged updates per seed (return 10 * seed + update), eval.json."""
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps(config_to_json(config)))
+    with (run_dir / "metrics.csv").open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["seed", "update", "train/env_steps", "train/episode_return"])
+        for update in (1, 2):
+            for seed in range(config.num_seeds):
+                writer.writerow([seed, update, 2048 * update, 10 * seed + update])
+    (run_dir / "eval.json").write_text(json.dumps({**evaluation, "device": "test card"}))
+
+
+def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
+    script = load_mujoco_script()
+    runs = tmp_path / "runs"
+    summary = lambda mean: {mode: {"mean": mean, "std": 1.0} for mode in ("greedy", "sampled")}  # noqa: E731
+    lanes_config = TrainConfig(env="humanoid", agent=AgentConfig(kind="cnap", lane_samplers=FOUR_SAMPLERS), num_seeds=8)
+    write_run(runs / "humanoid-lanes", lanes_config, {**summary(0.0), "lanes": {s: summary(100.0 + i) for i, s in enumerate(FOUR_SAMPLERS)}})
+    write_run(runs / "humanoid-ppo", dataclasses.replace(lanes_config, agent=AgentConfig(), num_seeds=2), summary(7.0))
+
+    args = script.Args(command="report", figures=(5,), envs=("humanoid",), runs_dir=runs, results_dir=tmp_path / "results")
+    assert script.selected_runs(args) == [("humanoid", "ppo"), ("humanoid", "lanes")]
+    command = script.train_command(dataclasses.replace(args, runs_dir=tmp_path / "fresh"), "humanoid", "lanes")
+    assert command[command.index("--seeds") + 1] == "20"
+    assert command[command.index("--lane-samplers") + 1:] == list(FOUR_SAMPLERS)
+    no_lanes = dataclasses.replace(args, sampler_lanes=False)
+    assert script.selected_runs(no_lanes) == [("humanoid", agent) for agent in ("ppo",) + FOUR_SAMPLERS]
+
+    curves = script.selected_curves(args)
+    assert list(curves) == [("humanoid", agent) for agent in ("ppo",) + FOUR_SAMPLERS]
+    # learned_gaussian is the second sampler: seeds 2 and 3 of the lanes run.
+    np.testing.assert_array_equal(curves["humanoid", "learned_gaussian"].returns, [[21, 22], [31, 32]])
+    assert curves["humanoid", "learned_gaussian"].evaluation["greedy"]["mean"] == 101.0
+    assert curves["humanoid", "ppo"].lanes == 1 and curves["humanoid", "reuse_policy"].lanes == 4
+
+    script.report(args)
+    table = (tmp_path / "results" / "mujoco.md").read_text()
+    assert "| humanoid | CNAP Learned-Gaussian | 2 | 4,096 | 27.0 +- 5.0 | 101.0 +- 1.0 | 101.0 +- 1.0 | nan (4 lanes) | test card |" in table
+    assert (tmp_path / "results" / "figure5.png").stat().st_size > 0
