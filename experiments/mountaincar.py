@@ -14,6 +14,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import subprocess
 import time
 from pathlib import Path
 
@@ -137,6 +138,8 @@ class Row:
     """Wall time of the row: compilation, its share of pre-training, training, evaluation."""
     device: str
     """Where it ran."""
+    code: str
+    """The commit of the code that measured it (`+changes`: with uncommitted changes; `unknown`: not a git checkout)."""
 
 
 def measure(variant: Variant, args: Args, pretrained: dict[int, PretrainedTransition]) -> Row:
@@ -149,7 +152,19 @@ def measure(variant: Variant, args: Args, pretrained: dict[int, PretrainedTransi
         training_goal_rollouts=(training_returns > 0).sum(axis=1).tolist(),
         seconds=seconds,
         device=jax.devices()[0].device_kind,
+        code=code_version(),
     )
+
+
+def code_version() -> str:
+    """`git`'s short commit of this checkout, `+changes` if its tracked files differ from it; `unknown` without git."""
+    def git(*command: str) -> str:
+        return subprocess.run(["git", *command], cwd=RESULTS.parent, capture_output=True, text=True, check=True).stdout.strip()
+
+    try:
+        return git("rev-parse", "--short", "HEAD") + ("+changes" if git("status", "--porcelain", "--untracked-files=no") else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
 
 
 def row_key(variant: Variant) -> str:
@@ -175,19 +190,19 @@ def write_results(rows: dict[str, Row], args: Args) -> None:
              "it keeps each measured row in `mountaincar_rows.json` and measures only the missing ones.", ""]
     for table, (title, variants) in TABLES.items():
         lines += [f"## {title}", "", "| model | bins | GNN steps | ours | paper | seeds solved | seeds reaching the goal in training | "
-                  "ours, training episodes | seconds | device |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "ours, training episodes | seconds | device | code |", "|---|---|---|---|---|---|---|---|---|---|---|"]
         for variant in variants:
             paper = PAPER.get(variant)
             paper_text = f"{paper[0]:.2f} +- {paper[1]:.2f}" if paper else "n/a"
             row = rows.get(row_key(variant))
             if row is None:
-                lines.append(f"| {variant.label} | {variant.bins} | {variant.gnn_steps} | not run | {paper_text} | | | | | |")
+                lines.append(f"| {variant.label} | {variant.bins} | {variant.gnn_steps} | not run | {paper_text} | | | | | | |")
                 continue
             seeds, training = np.asarray(row.seed_means), np.asarray(row.training_means)
             lines.append(
                 f"| {variant.label} | {variant.bins} | {variant.gnn_steps} | {row.mean:.2f} +- {row.std:.2f} ({seeds.std():.2f}) | "
                 f"{paper_text} | {(seeds > 0).sum()}/{len(seeds)} | {(np.asarray(row.training_goal_rollouts) > 0).sum()}/{len(seeds)} | "
-                f"{training.mean():.2f} +- {training.std():.2f} | {row.seconds:.0f} | {row.device} |"
+                f"{training.mean():.2f} +- {training.std():.2f} | {row.seconds:.0f} | {row.device} | {row.code} |"
             )
         lines.append("")
     (args.results_dir / "mountaincar.md").write_text("\n".join(lines))
