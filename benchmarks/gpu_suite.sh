@@ -24,11 +24,13 @@ bench() {  # bench NAME SECONDS ARGS...: a throughput.py run whose JSON joins re
   [ -f "/tmp/gpu_suite_logs/$name.json" ] && { tr -d '\n' < "/tmp/gpu_suite_logs/$name.json"; echo; } >> "$OUT/results.jsonl"
 }
 
-# Three parts, so that each fits one 10-minute device call (default: all three). The limits
+# Four parts, so that each fits one 10-minute device call (default: all four). The limits
 # leave room for a fresh machine, where compiling one humanoid training program took ~90 s.
 # part1: PPO against the physics, CNAP d = 1 at the same batch, the data-parallel path on one
 # device. part2: executor pretraining, a humanoid CLI run, Brax's PPO. part3: CNAP d = 2, 3
-# on shorter rollouts (K^d leaves per state).
+# on shorter rollouts (K^d leaves per state). part4: the paper's regime on humanoid as the
+# figures train it: 5 seeds of one sampler, the four samplers x 5 seeds as lanes of one
+# program, 20 seeds of one sampler (results in lanes.jsonl).
 part=${1:-all}
 if [ "$part" = all ] || [ "$part" = part1 ]; then
   bench ppo 200 --skip-brax --updates 3
@@ -45,4 +47,10 @@ if [ "$part" = all ] || [ "$part" = part2 ]; then
   for f in eval.json metrics.csv learning_curve.png; do cp /tmp/gpu_suite_runs/*/"$f" "$OUT/humanoid_fast_$f" 2>/dev/null; done
   bench brax 280 --skip-physics
 fi
-cat "$OUT/results.jsonl" >> "$OUT/suite.log" 2>/dev/null
+if [ "$part" = all ] || [ "$part" = part4 ]; then
+  lanes="python3 benchmarks/seed_lanes.py --env humanoid --agent cnap --updates 2 --json-out $OUT/lanes.jsonl"
+  step lanes_one_sampler_5 170 $lanes --seeds 5
+  step lanes_four_samplers_20 190 $lanes --seeds 20 --lane-samplers manual_gaussian learned_gaussian reuse_policy learned_sampling
+  step lanes_one_sampler_20 160 $lanes --seeds 20
+fi
+cat "$OUT/results.jsonl" "$OUT/lanes.jsonl" >> "$OUT/suite.log" 2>/dev/null
