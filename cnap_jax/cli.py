@@ -118,6 +118,8 @@ def config_from_args(args: TrainArgs) -> TrainConfig:
     """The preset for `args.env`, with the command line's overrides applied."""
     if args.env is None:
         raise ConfigError("env is required: pass --env NAME (or --resume RUN_DIR to continue a run).")
+    if args.sampler is not None and args.lane_samplers is not None:
+        raise ConfigError("give --sampler or --lane-samplers, not both.")
     config = preset(args.env, args.preset)
     ppo_overrides = {
         "total_steps": args.total_steps,

@@ -103,7 +103,7 @@ class AgentConfig:
     sampler: str = "manual_gaussian"
     """CNAP: neighbour sampler (expand_all, manual_gaussian, learned_gaussian, reuse_policy, learned_sampling, uniform)."""
     lane_samplers: tuple[str, ...] = ()
-    """CNAP: if given, these samplers (not expand_all) train side by side in one program and `sampler` is unused; the seeds are split into equal consecutive blocks, one per sampler (see `samplers`)."""
+    """CNAP: if given, these samplers (not expand_all) train side by side in one program and `sampler` is unused; the seeds are split into equal consecutive blocks, one per sampler, each block with the same keys."""
     num_neighbours: int = 10
     """CNAP: K, actions expanded per tree node (expand_all always expands all N^D)."""
     gnn_steps: int = 1
@@ -185,6 +185,10 @@ def validate(config: TrainConfig) -> None:
         (
             all(name in SAMPLERS and name != "expand_all" for name in config.agent.lane_samplers),
             f"agent.lane_samplers must be samplers other than expand_all (whose K differs); got {config.agent.lane_samplers}.",
+        ),
+        (
+            len(set(config.agent.lane_samplers)) == len(config.agent.lane_samplers),
+            f"agent.lane_samplers must not repeat a sampler; got {config.agent.lane_samplers}.",
         ),
         (
             not config.agent.lane_samplers or (len(config.agent.lane_samplers) >= 2 and config.agent.kind == "cnap"),

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 
 from cnap_jax.checkpointing import restore_latest
 from cnap_jax.config import TrainConfig
@@ -25,13 +26,22 @@ from cnap_jax.train import TrainState, Trainer, make_train
 
 
 def train_keys(config: TrainConfig) -> jax.Array:
-    """`[S, 2]` keys of the training seeds."""
-    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 0), config.num_seeds)
+    """`[S, 2]` keys of the training seeds.
+
+    With sampler lanes every lane gets the same keys, those of a run of its seeds alone: a
+    lane reproduces the separate run of its sampler, and lane i's seed j shares its key with
+    seed j of the PPO run.
+    """
+    num_lanes = len(config.agent.samplers)
+    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 0), config.num_seeds // num_lanes)
+    return jnp.tile(keys, (num_lanes, 1))
 
 
 def eval_keys(config: TrainConfig) -> jax.Array:
-    """`[S, 2]` keys of the final evaluation, disjoint from the training keys."""
-    return jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 1), config.num_seeds)
+    """`[S, 2]` keys of the final evaluation, disjoint from the training keys (shared by lanes as they are)."""
+    num_lanes = len(config.agent.samplers)
+    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 1), config.num_seeds // num_lanes)
+    return jnp.tile(keys, (num_lanes, 1))
 
 
 @functools.lru_cache(maxsize=8)

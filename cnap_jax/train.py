@@ -437,7 +437,10 @@ class Trainer:
 
     def lanes(self, num_seeds: int) -> jax.Array:
         """`[S]` int32, the lane of each seed: consecutive equal blocks, one per `config.agent.samplers`."""
-        return jnp.asarray(seed_lanes(num_seeds, len(self.config.agent.samplers)))
+        num_lanes = len(self.config.agent.samplers)
+        if num_seeds % num_lanes:
+            raise ConfigError(f"{num_seeds} seeds do not split into the {num_lanes} lane samplers; give a multiple.")
+        return jnp.asarray(seed_lanes(num_seeds, num_lanes))
 
     def init_seeds(self, keys: jax.Array, pretrained: PretrainedTransition | None = None) -> TrainState:
         """`init` of every seed `keys [S, 2]`, each in its lane (see `lanes`); `pretrained` leaves `[S, ...]`."""
@@ -462,15 +465,20 @@ class Trainer:
         )
 
     def init(
-        self, key: jax.Array, pretrained: PretrainedTransition | None = None, lane: jax.Array | int = 0
+        self, key: jax.Array, pretrained: PretrainedTransition | None = None, lane: jax.Array | int | None = None
     ) -> TrainState:
         """The train state before the first update.
 
         Args:
           key: the seed's key.
           pretrained: skips the transition pre-training, see `pretrained`.
-          lane: which of `config.agent.samplers` the seed trains (`init_seeds` assigns them).
+          lane: which of `config.agent.samplers` the seed trains (`init_seeds` assigns them);
+            required when there are several.
         """
+        if lane is None:
+            if len(self.config.agent.samplers) > 1:
+                raise ConfigError("the config trains several samplers as lanes: use init_seeds / train_seeds, or pass the seed's lane.")
+            lane = 0
         params_key, env_key, run_key, pretrain_key = jax.random.split(key, 4)
         params = self.agent.init(params_key, self.env.observation_size, lane)
         env_state = self.env.reset(env_key)
@@ -499,7 +507,7 @@ class Trainer:
         return jax.lax.scan(iteration, state, None, num_updates)
 
     def train(
-        self, key: jax.Array, pretrained: PretrainedTransition | None = None, lane: jax.Array | int = 0
+        self, key: jax.Array, pretrained: PretrainedTransition | None = None, lane: jax.Array | int | None = None
     ) -> tuple[TrainState, Metrics]:
         return self.run(self.init(key, pretrained, lane), self.config.ppo.num_updates)
 

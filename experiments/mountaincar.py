@@ -138,11 +138,11 @@ class Row:
     """Wall time of the row: compilation, its share of pre-training, training, evaluation."""
     device: str
     """Where it ran."""
-    code: str
-    """The commit of the code that measured it (`+changes`: with uncommitted changes; `unknown`: not a git checkout)."""
+    code: str = "unknown"
+    """The commit of the code that measured it (`+changes`: with uncommitted changes; `unknown`: not a git checkout or not recorded)."""
 
 
-def measure(variant: Variant, args: Args, pretrained: dict[int, PretrainedTransition]) -> Row:
+def measure(variant: Variant, args: Args, pretrained: dict[int, PretrainedTransition], code: str) -> Row:
     returns, training_returns, seconds = run_variant(variant, args, pretrained)
     return Row(
         mean=float(returns.mean()),
@@ -152,7 +152,7 @@ def measure(variant: Variant, args: Args, pretrained: dict[int, PretrainedTransi
         training_goal_rollouts=(training_returns > 0).sum(axis=1).tolist(),
         seconds=seconds,
         device=jax.devices()[0].device_kind,
-        code=code_version(),
+        code=code,
     )
 
 
@@ -224,6 +224,7 @@ def main(args: Args) -> None:
         raise SystemExit(f"error: {store} holds rows measured with {saved['settings']}, not {settings}; move it away first.")
     rows = {key: Row(**row) for key, row in saved["rows"].items()}
     pretrained: dict[int, PretrainedTransition] = {}
+    code = code_version()  # Before the first row rewrites the tracked results.
     start = time.perf_counter()
     for table in args.tables:
         for variant in TABLES[table][1]:
@@ -233,7 +234,7 @@ def main(args: Args) -> None:
             if args.max_tree_leaves is not None and tree_leaves(variant) > args.max_tree_leaves:
                 print(f"skipped {key}: {tree_leaves(variant)} tree leaves > --max-tree-leaves {args.max_tree_leaves}", flush=True)
                 continue
-            rows[key] = measure(variant, args, pretrained)
+            rows[key] = measure(variant, args, pretrained, code)
             saved["rows"] = {k: dataclasses.asdict(v) for k, v in rows.items()}
             store.write_text(json.dumps(saved, indent=1))
             write_results(rows, args)

@@ -127,6 +127,11 @@ def run_name(env: str, agent: str) -> str:
 def train_command(args: Args, env: str, agent: str) -> list[str] | None:
     """The `cnap_jax.train` command line that starts or resumes a run; None when it is finished."""
     run_dir = args.runs_dir / run_name(env, agent)
+    if agent == LANES and (run_dir / "config.json").exists():
+        trained = tuple(json.loads((run_dir / "config.json").read_text())["agent"]["lane_samplers"])
+        if trained != lane_samplers(args, env):
+            raise SystemExit(f"error: {run_dir} trains the samplers {trained}, not {lane_samplers(args, env)}; "
+                             "select those, or move the folder away.")
     if (run_dir / "eval.json").exists():
         return None
     command = [sys.executable, "-m", "cnap_jax.train"]
@@ -241,14 +246,17 @@ def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
 
 
 def selected_curves(args: Args) -> dict[tuple[str, str], Curve]:
-    """The selected agents' curves in figure order, each from its own run folder or else from its env's lanes run."""
+    """The selected agents' curves in figure order, from their own run folder or their env's lanes run.
+
+    Where both exist, a finished one (with an evaluation) wins, then the own run folder.
+    """
     selected = selected_agents(args)
     lanes = {env: curves_of_run(args, env, LANES) for env in dict.fromkeys(env for env, _ in selected)}
     found = {}
     for env, agent in selected:
-        curve = curves_of_run(args, env, agent).get(agent) or lanes[env].get(agent)
-        if curve is not None:
-            found[env, agent] = curve
+        candidates = [curve for curve in (curves_of_run(args, env, agent).get(agent), lanes[env].get(agent)) if curve]
+        if candidates:
+            found[env, agent] = max(candidates, key=lambda curve: bool(curve.evaluation))  # max keeps the first of equals
     return found
 
 
@@ -329,13 +337,14 @@ def frames(args: Args) -> None:
         for agent, label in (("ppo", "PPO"), ("manual_gaussian", "CNAP (Manual-Gaussian)")):
             candidates = (agent, LANES) if agent in SAMPLERS else (agent,)
             found = [name for name in candidates if (args.runs_dir / run_name(env, name) / "checkpoints").exists()]
-            if not found:
+            run = load_run(args.runs_dir / run_name(env, found[0])) if found else None
+            if run is None or (found[0] == LANES and agent not in run.config.agent.samplers):
                 continue
-            run = load_run(args.runs_dir / run_name(env, found[0]))
-            seed = int(run.config.seeds_by_sampler().get(agent, [0])[0])  # The agent's first seed in a lanes run.
-            states, episode_return = record_seed_episode(run, greedy=True, seed_index=seed)
+            # Seed 0 of the agent: of its lane in a lanes run, with the same keys as seed 0 of a run of its own.
+            seed_index = int(run.config.seeds_by_sampler()[agent][0]) if found[0] == LANES else 0
+            states, episode_return = record_seed_episode(run, greedy=True, seed_index=seed_index)
             episode = rendering.episode_frames(env, states)
-            title = f"{label}: seed {seed} after {run.step} updates, return {episode_return:.1f} over {len(episode)} steps"
+            title = f"{label}: seed 0 after {run.step} updates, return {episode_return:.1f} over {len(episode)} steps"
             rows.append((title, rendering.frame_strip(episode)))
         if not rows:
             continue

@@ -1,5 +1,6 @@
 import dataclasses
 import functools
+import json
 
 import chex
 import flax.linen as nn
@@ -14,6 +15,7 @@ from cnap_jax.checkpointing import config_from_json, config_to_json
 from cnap_jax.cnap import CNAPAgent, CNAPNetwork, SharedInputDense, TreeSpec, execute_tree
 from cnap_jax.config import SAMPLERS, AgentConfig, ConfigError, PPOConfig, TrainConfig
 from cnap_jax.executor import Processor, init_executor, processor_params_of
+from cnap_jax.runs import train_keys
 from cnap_jax.train import make_train, train_iteration
 
 PROCESSOR = processor_params_of(init_executor(jax.random.PRNGKey(0), 50))
@@ -246,7 +248,10 @@ def test_sampler_lanes_train_each_seed_as_its_sampler_alone():
     samplers_in_lanes = ("manual_gaussian", "learned_sampling")
     config = dataclasses.replace(cnap_config(lane_samplers=samplers_in_lanes), num_seeds=2)
     assert {name: list(seeds) for name, seeds in config.seeds_by_sampler().items()} == {"manual_gaussian": [0], "learned_sampling": [1]}
-    assert config_from_json(config_to_json(config)) == config  # Tuples survive the run folder's JSON.
+    assert config_from_json(json.loads(json.dumps(config_to_json(config)))) == config  # Tuples survive config.json.
+    # Every lane has the keys of a one-sampler run of its seeds.
+    one_sampler = dataclasses.replace(config, agent=dataclasses.replace(config.agent, lane_samplers=()), num_seeds=1)
+    np.testing.assert_array_equal(train_keys(config), np.tile(train_keys(one_sampler), (2, 1)))
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     lanes = make_train(config)
     initial = jax.jit(lanes.init_seeds)(keys)
@@ -271,8 +276,17 @@ def test_sampler_lanes_train_each_seed_as_its_sampler_alone():
         (dict(lane_samplers=("manual_gaussian",)), "at least two"),
         (dict(kind="ppo", lane_samplers=("manual_gaussian", "uniform")), "cnap agent"),
         (dict(lane_samplers=("manual_gaussian", "uniform", "reuse_policy")), "multiple of the 3"),
+        (dict(lane_samplers=("uniform", "uniform")), "must not repeat"),
     ],
 )
 def test_bad_sampler_lanes_are_refused(changes, message):
     with pytest.raises(ConfigError, match=message):
         make_train(dataclasses.replace(cnap_config(**changes), num_seeds=2))
+
+
+def test_a_lanes_trainer_needs_each_seed_s_lane():
+    trainer = make_train(dataclasses.replace(cnap_config(lane_samplers=("manual_gaussian", "uniform")), num_seeds=2))
+    with pytest.raises(ConfigError, match="init_seeds"):
+        jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    with pytest.raises(ConfigError, match="multiple"):
+        trainer.lanes(3)
