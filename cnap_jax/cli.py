@@ -36,7 +36,7 @@ from cnap_jax.checkpointing import (
 )
 from cnap_jax.config import ConfigError, TrainConfig, preset, validate
 from cnap_jax.envs import make_env
-from cnap_jax.evaluation import evaluate_seeds, format_summary, summarize
+from cnap_jax.evaluation import evaluate_seeds, format_summaries, summarize
 from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import paper_label, plot_learning_curves
 from cnap_jax.run_logging import RunLogger, read_metrics
@@ -320,10 +320,7 @@ def train_run(
             trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config
         )
         for mode, mode_returns in returns.items():
-            print(format_summary(mode, mode_returns))
-        for sampler, seeds in lanes.items():
-            for mode, mode_returns in returns.items():
-                print(f"{sampler}: {format_summary(mode, mode_returns[seeds])}")
+            print("\n".join(format_summaries(config, mode, mode_returns)))
         logger.log_eval(returns, config.ppo.num_updates)
     finally:
         checkpointer.close()

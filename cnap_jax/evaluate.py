@@ -21,7 +21,7 @@ import tyro  # noqa: E402
 
 from cnap_jax.checkpointing import CheckpointError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
-from cnap_jax.evaluation import evaluate_seeds, format_summary  # noqa: E402
+from cnap_jax.evaluation import evaluate_seeds, format_summaries  # noqa: E402
 from cnap_jax.runs import eval_keys, load_run, record_seed_episode  # noqa: E402
 
 
@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     returns = evaluate_seeds(
         agent, run.state.params, run.state.obs_stats, keys, env=env, config=config, modes=(mode,)
     )[mode]
-    print(format_summary(mode, returns))
+    print("\n".join(format_summaries(config, mode, returns)))
 
     if args.video is None and args.frames is None:
         return 0

@@ -11,7 +11,8 @@ import pytest
 
 from cnap_jax import distributions, evaluate
 from cnap_jax.discretization import bins_to_actions
-from cnap_jax.evaluation import act
+from cnap_jax.config import AgentConfig, TrainConfig
+from cnap_jax.evaluation import act, format_summaries
 from cnap_jax.runs import load_policy
 from cnap_jax.train import normalize_observations
 from tiny_runs import TINY_ARGS, reference_run, xla_cache_env
@@ -161,3 +162,13 @@ def test_evaluate_cli_renders_a_mujoco_run(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "eval/greedy_return:" in result.stdout
     assert matplotlib.image.imread(strip).shape[:2] == (240, 8 * 320 + 7 * 4)
+
+
+def test_summaries_split_a_lanes_run_by_sampler():
+    lanes = TrainConfig(agent=AgentConfig(kind="cnap", lane_samplers=("manual_gaussian", "uniform")), num_seeds=4)
+    returns = np.array([[1.0, 1.0], [1.0, 1.0], [3.0, 3.0], [3.0, 3.0]])
+    overall, first, second = format_summaries(lanes, "greedy", returns)
+    assert overall.startswith("eval/greedy_return: 2.00 +- 1.00 over 2 episodes x 4 seed(s)")
+    assert first.startswith("manual_gaussian: eval/greedy_return: 1.00 +- 0.00 over 2 episodes x 2 seed(s)")
+    assert second.startswith("uniform: eval/greedy_return: 3.00 +- 0.00 over 2 episodes x 2 seed(s)")
+    assert format_summaries(TrainConfig(num_seeds=4), "greedy", returns) == [overall]
