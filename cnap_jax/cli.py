@@ -297,7 +297,7 @@ def train_run(
       NonFiniteError: the NaN guard stopped training.
     """
     config = trainer.config
-    lanes = config.seeds_by_sampler() if len(config.agent.samplers) > 1 else {}  # Reported apart.
+    lanes = config.seeds_by_sampler()  # Reported apart.
     run_dir = Path(run_dir).absolute()
     run_dir.mkdir(parents=True, exist_ok=True)
     if resume is None:

@@ -164,9 +164,9 @@ class TrainConfig:
     """Episodes per seed in the final evaluation."""
 
     def seeds_by_sampler(self) -> dict[str, np.ndarray]:
-        """The seed indices of each of `agent.samplers`, in order (every seed for a single sampler)."""
-        lanes = seed_lanes(self.num_seeds, len(self.agent.samplers))
-        return {name: np.flatnonzero(lanes == lane) for lane, name in enumerate(self.agent.samplers)}
+        """The seed indices of each of `agent.lane_samplers`, in order; {} without sampler lanes."""
+        lanes = seed_lanes(self.num_seeds, len(self.agent.lane_samplers) or 1)
+        return {name: np.flatnonzero(lanes == lane) for lane, name in enumerate(self.agent.lane_samplers)}
 
 
 def validate(config: TrainConfig) -> None:

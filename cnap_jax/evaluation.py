@@ -127,8 +127,8 @@ def format_summary(mode: str, returns: np.ndarray) -> str:
 
 def format_summaries(config: TrainConfig, mode: str, returns: np.ndarray) -> list[str]:
     """`format_summary` of all seeds `[S, E]`, then of each sampler's seeds when the run trained several as lanes."""
-    lanes = config.seeds_by_sampler() if len(config.agent.samplers) > 1 else {}
-    return [format_summary(mode, returns)] + [f"{name}: {format_summary(mode, returns[seeds])}" for name, seeds in lanes.items()]
+    lanes = config.seeds_by_sampler().items()
+    return [format_summary(mode, returns)] + [f"{name}: {format_summary(mode, returns[seeds])}" for name, seeds in lanes]
 
 
 def record_episode(

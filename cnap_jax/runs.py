@@ -25,23 +25,25 @@ from cnap_jax.evaluation import act, record_episode
 from cnap_jax.train import TrainState, Trainer, make_train
 
 
-def train_keys(config: TrainConfig) -> jax.Array:
-    """`[S, 2]` keys of the training seeds.
+def _seed_keys(config: TrainConfig, stream: int) -> jax.Array:
+    """`[S, 2]` keys of one stream of the base seed; with sampler lanes every lane gets the same keys.
 
-    With sampler lanes every lane gets the same keys, those of a run of its seeds alone: a
-    lane reproduces the separate run of its sampler, and lane i's seed j shares its key with
-    seed j of the PPO run.
+    Those are the keys of a run of the lane's seeds alone: a lane reproduces the separate run
+    of its sampler, and lane i's seed j shares its key with seed j of the PPO run.
     """
     num_lanes = len(config.agent.samplers)
-    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 0), config.num_seeds // num_lanes)
+    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), stream), config.num_seeds // num_lanes)
     return jnp.tile(keys, (num_lanes, 1))
+
+
+def train_keys(config: TrainConfig) -> jax.Array:
+    """`[S, 2]` keys of the training seeds."""
+    return _seed_keys(config, 0)
 
 
 def eval_keys(config: TrainConfig) -> jax.Array:
-    """`[S, 2]` keys of the final evaluation, disjoint from the training keys (shared by lanes as they are)."""
-    num_lanes = len(config.agent.samplers)
-    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(config.seed), 1), config.num_seeds // num_lanes)
-    return jnp.tile(keys, (num_lanes, 1))
+    """`[S, 2]` keys of the final evaluation, disjoint from the training keys."""
+    return _seed_keys(config, 1)
 
 
 @functools.lru_cache(maxsize=8)
