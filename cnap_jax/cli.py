@@ -38,7 +38,7 @@ from cnap_jax.config import ConfigError, TrainConfig, preset, validate
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds, format_summaries, summarize
 from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
-from cnap_jax.plotting import paper_label, plot_learning_curves
+from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.run_logging import RunLogger, read_metrics
 from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
 from cnap_jax.train import TrainState, Trainer, vmap_seeds
@@ -337,15 +337,13 @@ def train_run(
         ),
     )
     metrics = read_metrics(run_dir)
-    label, steps, returns_per_update = (
-        paper_label(config.agent.kind, config.agent.executor), metrics["train/env_steps"][0], metrics["train/episode_return"]
+    curves = curves_by_sampler(
+        paper_label(config.agent.kind, config.agent.executor),
+        metrics["train/env_steps"][0],
+        metrics["train/episode_return"],
+        lanes,
     )
-    curves = {f"{label} {sampler}": (steps, returns_per_update[seeds]) for sampler, seeds in lanes.items()}
-    plot_learning_curves(
-        curves or {label: (steps, returns_per_update)},
-        run_dir / "learning_curve.png",
-        title=config.env,
-    )
+    plot_learning_curves(curves, run_dir / "learning_curve.png", title=config.env)
     with ocp.StandardCheckpointer() as exporter:
         exporter.save(run_dir / "params", {"params": states.params, "obs_stats": states.obs_stats}, force=True)
     print(f"trained in {train_seconds:.1f} s; run folder: {run_dir}")

@@ -3,7 +3,8 @@
 Each curve is the mean over seeds with a shaded band of one standard deviation, against
 environment steps, as in the paper's figures. Curves are labelled with the paper's agent
 names (PPO, CNAP-R, CNAP-B) unless `--labels` says otherwise; runs with the same label are
-pooled, so that seeds trained in separate runs form one curve.
+pooled, so that seeds trained in separate runs form one curve. A sampler-lanes run
+(`--lane-samplers`) draws one curve per sampler, `LABEL sampler`.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 import tyro
 
 from cnap_jax.checkpointing import config_from_json
-from cnap_jax.plotting import paper_label, plot_learning_curves
+from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.run_logging import read_metrics
 
 
@@ -43,8 +44,8 @@ def curves_from_runs(
     """The curves of `plot_learning_curves` from run folders, and the runs' environments.
 
     Returns:
-      label -> (environment steps `[U]`, metric `[S, U]` pooled over the label's runs), and
-      the environment names in order of first appearance.
+      label -> (environment steps `[U]`, metric `[S, U]` pooled over the label's runs; each
+      sampler of a lanes run apart), and the environment names in order of first appearance.
 
     Raises:
       ValueError: a run lacks the metric, `labels` does not match `run_dirs`, or runs with one
@@ -60,13 +61,16 @@ def curves_from_runs(
         if metric not in metrics:
             raise ValueError(f"{run_dir}/metrics.csv has no column {metric!r}.")
         label = labels[index] if labels is not None else paper_label(config.agent.kind, config.agent.executor)
-        steps, values = metrics["train/env_steps"][0], metrics[metric]
-        if label in curves:
-            pooled_steps, pooled_values = curves[label]
-            if not np.array_equal(pooled_steps, steps):
-                raise ValueError(f"the runs labelled {label!r} differ in their environment steps; label them apart with --labels.")
-            values = np.concatenate([pooled_values, values])
-        curves[label] = (steps, values)
+        run_curves = curves_by_sampler(label, metrics["train/env_steps"][0], metrics[metric], config.seeds_by_sampler())
+        for curve_label, (steps, values) in run_curves.items():
+            if curve_label in curves:
+                pooled_steps, pooled_values = curves[curve_label]
+                if not np.array_equal(pooled_steps, steps):
+                    raise ValueError(
+                        f"the runs labelled {curve_label!r} differ in their environment steps; label them apart with --labels."
+                    )
+                values = np.concatenate([pooled_values, values])
+            curves[curve_label] = (steps, values)
         if config.env not in envs:
             envs.append(config.env)
     return curves, envs

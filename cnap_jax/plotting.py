@@ -46,6 +46,22 @@ def draw_curve(axis: Any, steps: np.ndarray, returns: np.ndarray, label: str, co
     axis.fill_between(steps[keep], mean - std, mean + std, color=line.get_color(), alpha=0.25)
 
 
+def curves_by_sampler(
+    label: str, steps: np.ndarray, returns: np.ndarray, seeds_by_sampler: dict[str, np.ndarray]
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """A run's curves: one per sampler of a sampler-lanes run (`"LABEL sampler"`), else one.
+
+    Args:
+      label: the run's label.
+      steps: env steps `[U]`.
+      returns: per-seed values `[S, U]`.
+      seeds_by_sampler: `TrainConfig.seeds_by_sampler()`, {} without lanes.
+    """
+    if not seeds_by_sampler:
+        return {label: (steps, returns)}
+    return {f"{label} {sampler}": (steps, returns[seeds]) for sampler, seeds in seeds_by_sampler.items()}
+
+
 def paper_label(agent_kind: str, executor: str) -> str:
     """The paper's name of an agent: PPO (the baseline), CNAP-R (Erdős–Rényi executor) or CNAP-B (binary)."""
     if agent_kind == "ppo":
