@@ -1,6 +1,10 @@
 #!/usr/bin/env bash
 # Every GPU measurement of benchmarks/RESULTS.md in one call, each step time-boxed.
 # Usage: OUT=/some/dir bash benchmarks/gpu_suite.sh   (results.jsonl and suite.log land in $OUT)
+# The GPU image lacks brax, mujoco, gymnax and tyro (with its dependencies). Fetch them into .whl/ with
+#   ../shared/device/fetch_wheels.sh && ../shared/device/fetch_wheels.sh tyro==1.0.17 docstring-parser==0.18.0 \
+#     typeguard==4.7.0 shtab==1.14.2 rich==15.0.0 markdown-it-py==4.3.0 mdurl==0.1.2 pygments==2.21.0 typing-extensions==4.16.0
+# and install them at the start of the device call as that script's header says (carry [".whl"]).
 set -u
 OUT=${OUT:-/tmp/gpu_suite}
 mkdir -p "$OUT" /tmp/gpu_suite_logs
