@@ -1,16 +1,14 @@
 """`experiments/mujoco.py`: which runs it trains, and how its report reads a lanes run."""
 
-import csv
 import dataclasses
 import importlib.util
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from cnap_jax.checkpointing import config_to_json
 from cnap_jax.config import AgentConfig, TrainConfig
+from tiny_runs import write_run
 
 EXPERIMENTS = Path(__file__).parents[1] / "experiments"
 FOUR_SAMPLERS = ("manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling")
@@ -24,19 +22,6 @@ def load_mujoco_script():
     sys.modules[spec.name] = module  # Its dataclasses look their module up there.
     spec.loader.exec_module(module)
     return module
-
-
-def write_run(run_dir: Path, config: TrainConfig, evaluation: dict) -> None:
-    """A finished run folder: config, two logged updates per seed (return 10 * seed + update), eval.json."""
-    run_dir.mkdir(parents=True)
-    (run_dir / "config.json").write_text(json.dumps(config_to_json(config)))
-    with (run_dir / "metrics.csv").open("w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["seed", "update", "train/env_steps", "train/episode_return"])
-        for update in (1, 2):
-            for seed in range(config.num_seeds):
-                writer.writerow([seed, update, 2048 * update, 10 * seed + update])
-    (run_dir / "eval.json").write_text(json.dumps({**evaluation, "device": "test card"}))
 
 
 def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):

@@ -1,14 +1,11 @@
-import csv
-import json
 import shutil
 
 import matplotlib.image
 import numpy as np
 
 from cnap_jax import plot
-from cnap_jax.checkpointing import config_to_json
 from cnap_jax.config import AgentConfig, TrainConfig
-from tiny_runs import reference_run
+from tiny_runs import reference_run, write_run
 
 
 def test_plot_cli_draws_runs_on_one_figure(tmp_path_factory, tmp_path, capsys):
@@ -48,16 +45,10 @@ def test_a_lanes_run_draws_one_curve_per_sampler(tmp_path):
     samplers = ("manual_gaussian", "uniform")
     config = TrainConfig(env="humanoid", agent=AgentConfig(kind="cnap", lane_samplers=samplers), num_seeds=4)
     run_dir = tmp_path / "lanes"
-    run_dir.mkdir()
-    (run_dir / "config.json").write_text(json.dumps(config_to_json(config)))
-    with (run_dir / "metrics.csv").open("w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["seed", "update", "train/env_steps", "train/episode_return"])
-        for update in (1, 2):
-            writer.writerows([seed, update, 100 * update, 10 * seed + update] for seed in range(4))
+    write_run(run_dir, config, {})
 
     curves, envs = plot.curves_from_runs([run_dir, run_dir], labels=["CNAP", "CNAP"])
     assert envs == ["humanoid"] and list(curves) == ["CNAP manual_gaussian", "CNAP uniform"]
     # Seeds 0, 1 plan with the first sampler and 2, 3 with the second; the two runs pool.
     np.testing.assert_array_equal(curves["CNAP uniform"][1], [[21, 22], [31, 32], [21, 22], [31, 32]])
-    np.testing.assert_array_equal(curves["CNAP manual_gaussian"][0], [100, 200])
+    np.testing.assert_array_equal(curves["CNAP manual_gaussian"][0], [2048, 4096])

@@ -1,6 +1,8 @@
-"""A tiny MountainCar run of the training CLI, shared by the checkpoint, evaluation and plot tests."""
+"""A tiny MountainCar run of the training CLI, shared by the checkpoint, evaluation and plot tests, and fabricated run folders."""
 
+import csv
 import dataclasses
+import json
 import os
 from pathlib import Path
 
@@ -8,8 +10,9 @@ import jax
 import numpy as np
 import tyro
 
-from cnap_jax.checkpointing import restore_latest
+from cnap_jax.checkpointing import config_to_json, restore_latest
 from cnap_jax.cli import TrainArgs, prepare_new_run, train_run
+from cnap_jax.config import TrainConfig
 from cnap_jax.runs import abstract_train_state
 from cnap_jax.train import Trainer, TrainState
 
@@ -83,3 +86,16 @@ def xla_cache_env(cache_dir: Path) -> dict[str, str]:
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
         "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
     }
+
+
+def write_run(run_dir: Path, config: TrainConfig, evaluation: dict) -> None:
+    """A finished run folder: config, two logged updates per seed (return 10 * seed + update), eval.json."""
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps(config_to_json(config)))
+    with (run_dir / "metrics.csv").open("w", newline="") as file:
+        writer = csv.writer(file)
+        writer.writerow(["seed", "update", "train/env_steps", "train/episode_return"])
+        for update in (1, 2):
+            for seed in range(config.num_seeds):
+                writer.writerow([seed, update, 2048 * update, 10 * seed + update])
+    (run_dir / "eval.json").write_text(json.dumps({**evaluation, "device": "test card"}))
