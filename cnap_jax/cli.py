@@ -4,6 +4,11 @@ A run folder holds `config.json`, `checkpoints/` (the last few train states, see
 `cnap_jax.checkpointing`), `metrics.csv` and `tensorboard/` (see `cnap_jax.run_logging`),
 and at the end `eval.json`, `learning_curve.png` and `params/` (final parameters and
 observation statistics). `--resume RUN_DIR` continues a run from its newest good checkpoint.
+
+`eval.json` holds the `greedy` and `sampled` return summaries over all seeds (with
+`--lane-samplers` also `lanes`, the same per sampler), `train_seconds` (the training chunks
+of this process only) and `resumed_at_update` (the update this process started from; 0 for
+a new run), so a resumed run's `train_seconds` is not mistaken for the whole run's.
 """
 
 from __future__ import annotations
@@ -332,7 +337,8 @@ def train_run(
             {**{mode: summarize(r) for mode, r in returns.items()},
              **({"lanes": {sampler: {mode: summarize(r[seeds]) for mode, r in returns.items()} for sampler, seeds in lanes.items()}}
                 if lanes else {}),
-             "train_seconds": train_seconds, "jax": jax.__version__, "device": jax.devices()[0].device_kind},
+             "train_seconds": train_seconds, "resumed_at_update": 0 if resume is None else resume.step,
+             "jax": jax.__version__, "device": jax.devices()[0].device_kind},
             indent=2,
         ),
     )
