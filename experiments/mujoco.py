@@ -271,15 +271,21 @@ def report(args: Args) -> None:
     lines = ["# MuJoCo (Figures 4 and 5): ours", "",
              "Training return: per seed, the mean episode return over the last 10% of the updates; "
              "mean +- std over seeds. Evaluation: greedy and sampled policy after training, mean +- std "
-             "over all episodes of all seeds. Wall seconds: every process of the run (compilation, "
+             "over all episodes of all seeds. At equal steps: the training return the same way, over the "
+             "updates up to the last one of the env's shortest run, so that runs stopped at different "
+             "points compare. Wall seconds: every process of the run (compilation, "
              "training, checkpoints and evaluation), summed over the device calls it was spread over; "
              "samplers trained as lanes of one run share it.", "",
-             "| env | agent | seeds | env steps | training return | eval greedy | eval sampled | wall seconds | card |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| env | agent | seeds | env steps | training return | at equal steps | eval greedy | eval sampled | wall seconds | card |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     with (args.results_dir / "mujoco_curves.csv").open("w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["env", "agent", "seed", "update", "env_steps", "episode_return"])
-        for (env, agent), curve in selected_curves(args).items():
+        found = selected_curves(args)
+        shortest = {}
+        for (env, _), curve in found.items():
+            shortest[env] = min(shortest.get(env, curve.updates[-1]), curve.updates[-1])
+        for (env, agent), curve in found.items():
             curves[env, agent] = curve.steps, curve.returns
             for seed in range(curve.returns.shape[0]):
                 for update, step, value in zip(curve.updates, curve.steps, curve.returns[seed]):
@@ -288,10 +294,13 @@ def report(args: Args) -> None:
                 f"{curve.evaluation[mode]['mean']:.1f} +- {curve.evaluation[mode]['std']:.1f}" if mode in curve.evaluation else "unfinished"
             )
             final = final_return(curve.returns)
+            up_to_shortest = curve.updates <= shortest[env]
+            equal = final_return(curve.returns[:, up_to_shortest])
             wall = f"{curve.wall_seconds:.0f}" + (f" ({curve.lanes} lanes)" if curve.lanes > 1 else "")
             lines.append(
                 f"| {env} | {'PPO' if agent == 'ppo' else 'CNAP ' + SAMPLER_TITLES[agent]} | {curve.returns.shape[0]} | "
-                f"{int(curve.steps[-1]):,} | {final.mean():.1f} +- {final.std():.1f} | {summary('greedy')} | "
+                f"{int(curve.steps[-1]):,} | {final.mean():.1f} +- {final.std():.1f} | "
+                f"{equal.mean():.1f} +- {equal.std():.1f} at {int(curve.steps[up_to_shortest][-1]):,} | {summary('greedy')} | "
                 f"{summary('sampled')} | {wall} | {curve.card} |"
             )
     (args.results_dir / "mujoco.md").write_text("\n".join(lines) + "\n")

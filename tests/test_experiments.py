@@ -30,7 +30,7 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
     summary = lambda mean: {mode: {"mean": mean, "std": 1.0} for mode in ("greedy", "sampled")}  # noqa: E731
     lanes_config = TrainConfig(env="humanoid", agent=AgentConfig(kind="cnap", lane_samplers=FOUR_SAMPLERS), num_seeds=8)
     write_run(runs / "humanoid-lanes", lanes_config, {**summary(0.0), "lanes": {s: summary(100.0 + i) for i, s in enumerate(FOUR_SAMPLERS)}})
-    write_run(runs / "humanoid-ppo", dataclasses.replace(lanes_config, agent=AgentConfig(), num_seeds=2), summary(7.0))
+    write_run(runs / "humanoid-ppo", dataclasses.replace(lanes_config, agent=AgentConfig(), num_seeds=2), summary(7.0), updates=3)
 
     args = script.Args(command="report", figures=(5,), envs=("humanoid",), runs_dir=runs, results_dir=tmp_path / "results")
     assert script.selected_runs(args) == [("humanoid", "ppo"), ("humanoid", "lanes")]
@@ -49,5 +49,7 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
 
     script.report(args)
     table = (tmp_path / "results" / "mujoco.md").read_text()
-    assert "| humanoid | CNAP Learned-Gaussian | 2 | 4,096 | 27.0 +- 5.0 | 101.0 +- 1.0 | 101.0 +- 1.0 | nan (4 lanes) | test card |" in table
+    assert "| humanoid | CNAP Learned-Gaussian | 2 | 4,096 | 27.0 +- 5.0 | 27.0 +- 5.0 at 4,096 | 101.0 +- 1.0 | 101.0 +- 1.0 | nan (4 lanes) | test card |" in table
+    # PPO ran one update longer: at equal steps it is read at the lanes run's last update.
+    assert "| humanoid | PPO | 2 | 6,144 | 8.0 +- 5.0 | 7.0 +- 5.0 at 4,096 | 7.0 +- 1.0 |" in table
     assert (tmp_path / "results" / "figure5.png").stat().st_size > 0

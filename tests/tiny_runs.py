@@ -88,14 +88,14 @@ def xla_cache_env(cache_dir: Path) -> dict[str, str]:
     }
 
 
-def write_run(run_dir: Path, config: TrainConfig, evaluation: dict) -> None:
-    """A finished run folder: config, two logged updates per seed (return 10 * seed + update), eval.json."""
+def write_run(run_dir: Path, config: TrainConfig, evaluation: dict, updates: int = 2) -> None:
+    """A finished run folder: config, `updates` logged updates per seed (return 10 * seed + update), eval.json."""
     run_dir.mkdir(parents=True)
     (run_dir / "config.json").write_text(json.dumps(config_to_json(config)))
     with (run_dir / "metrics.csv").open("w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["seed", "update", "train/env_steps", "train/episode_return"])
-        for update in (1, 2):
+        for update in range(1, updates + 1):
             for seed in range(config.num_seeds):
                 writer.writerow([seed, update, 2048 * update, 10 * seed + update])
     (run_dir / "eval.json").write_text(json.dumps({**evaluation, "device": "test card"}))
