@@ -54,6 +54,8 @@ ROLLOUT_TRANSITIONS = 2048
 
 LANES = "lanes"
 """The run of an env's samplers trained side by side (`ENV-lanes`)."""
+COMPILATION_CACHE = "jax_cache"
+"""The runs' shared folder of compiled programs (JAX's persistent compilation cache), in the runs folder."""
 
 
 def agents_of(env: str) -> tuple[str, ...]:
@@ -161,6 +163,9 @@ def train(args: Args) -> None:
     pending = [(env, agent, command) for env, agent in selected_runs(args)
                if (command := train_command(args, env, agent)) is not None]
     environment = dict(os.environ)
+    # A resumed run compiles the same programs as the segment before it (minutes for a lanes
+    # run), so they are kept on disk beside the run folders and read back instead.
+    environment.setdefault("JAX_COMPILATION_CACHE_DIR", str(args.runs_dir / COMPILATION_CACHE))
     if args.jobs > 1:
         # Each process would otherwise reserve most of the GPU's memory for itself. Reserving
         # 0.9 / jobs up front left too little for 10 processes' CUDA contexts on an H100

@@ -53,3 +53,30 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
     # PPO ran one update longer: at equal steps it is read at the lanes run's last update.
     assert "| humanoid | PPO | 2 | 6,144 | 8.0 +- 5.0 | 7.0 +- 5.0 at 4,096 | 7.0 +- 1.0 |" in table
     assert (tmp_path / "results" / "figure5.png").stat().st_size > 0
+
+
+class FinishedProcess:
+    """Stands for a training process that has already exited with status 0."""
+
+    returncode = 0
+
+    def poll(self):
+        return self.returncode
+
+
+def test_mujoco_train_gives_its_runs_a_shared_compilation_cache(tmp_path, monkeypatch):
+    script = load_mujoco_script()
+    environments = []
+    monkeypatch.setattr(script.subprocess, "Popen", lambda command, env, **_: environments.append(env) or FinishedProcess())
+    monkeypatch.setattr(script.time, "sleep", lambda seconds: None)
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+    runs = tmp_path / "runs"
+    args = script.Args(command="train", figures=(5,), envs=("humanoid",), runs_dir=runs)
+
+    script.train(args)
+    assert [env["JAX_COMPILATION_CACHE_DIR"] for env in environments] == [str(runs / "jax_cache")] * 2  # PPO and the lanes run
+    assert (runs / "humanoid-lanes.segments.jsonl").read_text().count('"exit": 0') == 1
+
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "own_cache"))
+    script.train(args)
+    assert environments[-1]["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "own_cache")
