@@ -287,9 +287,7 @@ def report(args: Args) -> None:
         writer = csv.writer(file)
         writer.writerow(["env", "agent", "seed", "update", "env_steps", "episode_return"])
         found = selected_curves(args)
-        shortest = {}
-        for (env, _), curve in found.items():
-            shortest[env] = min(shortest.get(env, curve.updates[-1]), curve.updates[-1])
+        shortest = {env: min(curve.updates[-1] for (run_env, _), curve in found.items() if run_env == env) for env, _ in found}
         for (env, agent), curve in found.items():
             curves[env, agent] = curve.steps, curve.returns
             for seed in range(curve.returns.shape[0]):
