@@ -6,7 +6,7 @@
 # Each quoted group is one `train --runs-dir experiments/runs/gpu --time-limit SECONDS` command;
 # the groups run at once. A later call on the same warm machine finds the run folders and the
 # compilation cache where this one left them and resumes. Back in $OUT: gpu.txt (card, versions),
-# train.log, runs.tgz (the run folders without checkpoints or cache: metrics, logs, eval.json);
+# train.log, runs.tgz.* (the run folders without checkpoints or cache: metrics, logs, eval.json);
 # with CHECKPOINTS=1 also ckpt.tgz.* (the newest checkpoint of each run, in 15 MB parts).
 # A 20-seed lanes run's checkpoint is about 30 MB, so a few fit the 64 MiB a call may carry or return.
 set -u
@@ -23,7 +23,8 @@ for group in "$@"; do
   python3 experiments/mujoco.py train --time-limit "$seconds" --runs-dir "$runs" $group >> "$OUT/train.log" 2>&1 &
 done
 wait
-tar czf "$OUT/runs.tgz" --exclude=checkpoints --exclude=rejected_checkpoints --exclude=jax_cache -C "$runs" .
+# A file that comes back may hold 16 MiB: the run folders come in 15 MB parts (`cat runs.tgz.* | tar xz`).
+tar cz --exclude=checkpoints --exclude=rejected_checkpoints --exclude=jax_cache -C "$runs" . | split -b 15M - "$OUT/runs.tgz."
 if [ "${CHECKPOINTS:-0}" = 1 ]; then
   newest=$(cd "$runs" && for d in */checkpoints; do s=$(ls "$d" | grep -E '^[0-9]+$' | sort -n | tail -1); [ -n "$s" ] && echo "$d/$s"; done)
   [ -n "$newest" ] && (cd "$runs" && tar cz $newest) | split -b 15M - "$OUT/ckpt.tgz."
