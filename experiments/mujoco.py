@@ -309,10 +309,12 @@ def report(args: Args) -> None:
     (args.results_dir / "mujoco.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
-    for figure_number, envs in FIGURES.items():
-        if not any((env, agent) in curves for env in envs for agent in SAMPLERS):
+    for figure_number, figure_envs in FIGURES.items():
+        # A row per env with curves, so that a report of one env draws no empty panels.
+        envs = [env for env in figure_envs if any((env, agent) in curves for agent in SAMPLERS)]
+        if not envs:
             continue
-        figure = Figure(figsize=(16, 7))
+        figure = Figure(figsize=(16, 3.5 * len(envs)))
         axes = figure.subplots(len(envs), len(SAMPLERS), squeeze=False)
         for row, env in enumerate(envs):
             for column, sampler in enumerate(SAMPLERS):

@@ -5,6 +5,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import matplotlib.image
 import numpy as np
 
 from cnap_jax.config import AgentConfig, TrainConfig
@@ -52,7 +53,8 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
     assert "| humanoid | CNAP Learned-Gaussian | 2 | 4,096 | 27.0 +- 5.0 | 27.0 +- 5.0 at 4,096 | 101.0 +- 1.0 | 101.0 +- 1.0 | nan (4 lanes) | test card |" in table
     # PPO ran one update longer: at equal steps it is read at the lanes run's last update.
     assert "| humanoid | PPO | 2 | 6,144 | 8.0 +- 5.0 | 7.0 +- 5.0 at 4,096 | 7.0 +- 1.0 |" in table
-    assert (tmp_path / "results" / "figure5.png").stat().st_size > 0
+    # One row of panels, humanoid's: humanoidstandup has no runs here.
+    assert matplotlib.image.imread(tmp_path / "results" / "figure5.png").shape[:2] == (385, 1760)
 
 
 class FinishedProcess:
