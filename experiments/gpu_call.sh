@@ -6,9 +6,12 @@
 # Each quoted group is one `train --runs-dir experiments/runs/gpu --time-limit SECONDS` command;
 # the groups run at once. A later call on the same warm machine finds the run folders and the
 # compilation cache where this one left them and resumes. Back in $OUT: gpu.txt (card, versions),
-# train.log, runs.tgz.* (the run folders without checkpoints or cache: metrics, logs, eval.json);
-# with CHECKPOINTS=1 also ckpt.tgz.* (the newest checkpoint of each run, in 15 MB parts).
-# A 20-seed lanes run's checkpoint is about 30 MB, so a few fit the 64 MiB a call may carry or return.
+# train.log, runs.tgz.* (the run folders without checkpoints or cache: metrics, logs, eval.json)
+# and ckpt.tgz.* (the newest checkpoint of each unfinished run; none with CHECKPOINTS=0), both in
+# 15 MB parts: at most 8 files and 64 MiB come back. A 20-seed lanes run's checkpoint is about 30 MB.
+# To resume in a later session, on a fresh machine: here, `cat runs.tgz.* | tar xz -C experiments/runs/gpu`
+# and `cat ckpt.tgz.* | tar xz -C experiments/runs/gpu`; then carry experiments/runs/gpu beside the
+# wheels (64 MiB in all travel), and the same call resumes the runs (compiling again).
 set -u
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "${WHEELS:-.whl}"/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
@@ -25,8 +28,12 @@ done
 wait
 # A file that comes back may hold 16 MiB: the run folders come in 15 MB parts (`cat runs.tgz.* | tar xz`).
 tar cz --exclude=checkpoints --exclude=rejected_checkpoints --exclude=jax_cache -C "$runs" . | split -b 15M - "$OUT/runs.tgz."
-if [ "${CHECKPOINTS:-0}" = 1 ]; then
-  newest=$(cd "$runs" && for d in */checkpoints; do s=$(ls "$d" | grep -E '^[0-9]+$' | sort -n | tail -1); [ -n "$s" ] && echo "$d/$s"; done)
+if [ "${CHECKPOINTS:-1}" = 1 ]; then
+  # A finished run (its eval.json written) needs no checkpoint to go on.
+  newest=$(cd "$runs" && for d in */checkpoints; do
+    [ -e "${d%/checkpoints}/eval.json" ] && continue
+    s=$(ls "$d" | grep -E '^[0-9]+$' | sort -n | tail -1); [ -n "$s" ] && echo "$d/$s"; done)
+  # shellcheck disable=SC2086  # a list of folders
   [ -n "$newest" ] && (cd "$runs" && tar cz $newest) | split -b 15M - "$OUT/ckpt.tgz."
 fi
 ls -la "$OUT"
