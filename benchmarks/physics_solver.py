@@ -30,7 +30,8 @@ SOLVER_SETTINGS: dict[str, dict[str, Any] | None] = {
     "4 iterations, 4 line-search steps": {"opt.iterations": 4, "opt.ls_iterations": 4},
     "converged: 100 iterations, 50 line-search steps": {"opt.iterations": 100, "opt.ls_iterations": 50},
 }
-"""Overrides applied to the env's `System` (None: as brax loads it)."""
+"""Overrides applied to the env's `System` (None: as brax loads it). brax's Humanoid settings also
+disable Euler damping, so that row differs from the file in more than the solver's counts."""
 
 
 @dataclasses.dataclass(frozen=True)
