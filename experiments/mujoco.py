@@ -13,10 +13,13 @@ except that the 2048 transitions come from `--num-envs` parallel environments of
   python experiments/mujoco.py train --envs humanoid --agents ppo manual_gaussian --jobs 2
   python experiments/mujoco.py report                     # tables, curves and CSVs from the run folders
   python experiments/mujoco.py frames                     # 8 frames of PPO and CNAP (Manual-Gaussian)
+  python experiments/mujoco.py figure --curves A/mujoco_curves.csv B/mujoco_curves.csv --results-dir C
 
 `report` writes `experiments/results/mujoco.md`, `mujoco_curves.csv` (per seed and update)
 and `figure4.png` / `figure5.png`, laid out as the paper's figures: one panel per env and
-sampler, CNAP (red) against PPO (blue), and on Swimmer expand-all (green).
+sampler, CNAP (red) against PPO (blue), and on Swimmer expand-all (green). `figure` draws the
+same figures from the `mujoco_curves.csv` of earlier reports, so that runs whose folders are gone
+(they are not committed) can be drawn beside new ones.
 """
 
 from __future__ import annotations
@@ -67,8 +70,8 @@ def agents_of(env: str) -> tuple[str, ...]:
 class Args:
     """Train, report or render the MuJoCo experiments."""
 
-    command: tyro.conf.Positional[Literal["train", "report", "frames"]]
-    """train: train (or resume) the runs; report: tables, curves and CSVs; frames: the appendix's frames."""
+    command: tyro.conf.Positional[Literal["train", "report", "figure", "frames"]]
+    """train: train (or resume) the runs; report: tables, curves and CSVs; figure: the figures from --curves; frames: the appendix's frames."""
     figures: tuple[int, ...] = (4, 5)
     """The paper's figures whose envs are used (4: Swimmer, HalfCheetah; 5: Humanoid, HumanoidStandup)."""
     envs: tuple[str, ...] = ()
@@ -93,6 +96,8 @@ class Args:
     """Folder of the run folders."""
     results_dir: Path = RESULTS
     """Folder that receives tables, curves and frames."""
+    curves: tuple[Path, ...] = ()
+    """For `figure`: the `mujoco_curves.csv` files of earlier reports (where two hold an env's agent, the last wins)."""
 
 
 def selected_agents(args: Args) -> list[tuple[str, str]]:
@@ -267,10 +272,6 @@ def selected_curves(args: Args) -> dict[tuple[str, str], Curve]:
 
 def report(args: Args) -> None:
     """Writes the table, the per-seed curves CSV and the figures from the run folders that exist."""
-    from matplotlib.figure import Figure
-
-    from cnap_jax.plotting import draw_curve
-
     args.results_dir.mkdir(parents=True, exist_ok=True)
     curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
     lines = ["# MuJoCo (Figures 4 and 5): ours", "",
@@ -308,10 +309,46 @@ def report(args: Args) -> None:
             )
     (args.results_dir / "mujoco.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
+    draw_figures(curves, args.results_dir)
+
+
+def read_curves(paths: tuple[Path, ...], selected: list[tuple[str, str]]) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
+    """The selected (env, agent) curves of `mujoco_curves.csv` files: env steps `[U]` and returns `[S, U]` (NaN: no episode ended)."""
+    rows: dict[tuple[str, str], dict[int, dict[int, tuple[int, float]]]] = {}
+    for path in paths:
+        with path.open(newline="") as file:
+            by_run = {}
+            for row in csv.DictReader(file):
+                seeds = by_run.setdefault((row["env"], row["agent"]), {})
+                seeds.setdefault(int(row["seed"]), {})[int(row["update"])] = int(row["env_steps"]), float(row["episode_return"])
+        rows.update(by_run)
+    curves = {}
+    for key in (pair for pair in selected if pair in rows):
+        seeds = rows[key]
+        updates = sorted(seeds[min(seeds)])
+        steps = np.array([seeds[min(seeds)][update][0] for update in updates])
+        returns = np.array([[seeds[seed][update][1] for update in updates] for seed in sorted(seeds)])
+        curves[key] = steps, returns
+    return curves
+
+
+def figures_from_curves(args: Args) -> None:
+    """Draws the figures from the curves CSVs of earlier reports (`--curves`)."""
+    if not args.curves:
+        raise SystemExit("error: figure needs --curves, the mujoco_curves.csv files to draw.")
+    args.results_dir.mkdir(parents=True, exist_ok=True)
+    draw_figures(read_curves(args.curves, selected_agents(args)), args.results_dir)
+
+
+def draw_figures(curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]], results_dir: Path) -> None:
+    """`figure4.png` / `figure5.png` in `results_dir`: a row of sampler panels per env with curves ((env, agent) -> steps `[U]`, returns `[S, U]`)."""
+    from matplotlib.figure import Figure
+
+    from cnap_jax.plotting import draw_curve
 
     for figure_number, figure_envs in FIGURES.items():
         # A row per env with curves, so that a report of one env draws no empty panels.
-        envs = [env for env in figure_envs if any((env, agent) in curves for agent in SAMPLERS)]
+        envs = [env for env in figure_envs if any(curve_env == env for curve_env, _ in curves)]
         if not envs:
             continue
         figure = Figure(figsize=(16, 3.5 * len(envs)))
@@ -332,8 +369,8 @@ def report(args: Args) -> None:
                 if axis.lines:
                     axis.legend(fontsize=7)
         figure.tight_layout()
-        figure.savefig(args.results_dir / f"figure{figure_number}.png", dpi=110)
-        print(f"wrote {args.results_dir / f'figure{figure_number}.png'}")
+        figure.savefig(results_dir / f"figure{figure_number}.png", dpi=110)
+        print(f"wrote {results_dir / f'figure{figure_number}.png'}")
 
 
 def frames(args: Args) -> None:
@@ -375,7 +412,7 @@ def frames(args: Args) -> None:
 
 
 def main(args: Args) -> None:
-    {"train": train, "report": report, "frames": frames}[args.command](args)
+    {"train": train, "report": report, "figure": figures_from_curves, "frames": frames}[args.command](args)
 
 
 if __name__ == "__main__":

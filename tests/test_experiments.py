@@ -57,6 +57,28 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
     assert matplotlib.image.imread(tmp_path / "results" / "figure5.png").shape[:2] == (385, 1760)
 
 
+def test_mujoco_figure_draws_from_the_curves_csvs_of_earlier_reports(tmp_path):
+    script = load_mujoco_script()
+    header = "env,agent,seed,update,env_steps,episode_return\n"
+    rows = lambda agent, returns: "".join(  # noqa: E731
+        f"swimmer,{agent},{seed},{update + 1},{2048 * (update + 1)},{value}\n"
+        for seed, seed_returns in enumerate(returns) for update, value in enumerate(seed_returns))
+    older, newer = tmp_path / "older.csv", tmp_path / "newer.csv"
+    older.write_text(header + rows("ppo", [[1, 2], [3, 4]]) + rows("expand_all", [[0, 0], [0, 0]]))
+    newer.write_text(header + rows("expand_all", [["nan", 5], [6, 7]]))
+    args = script.Args(command="figure", figures=(4,), curves=(older, newer), results_dir=tmp_path / "results")
+
+    curves = script.read_curves(args.curves, script.selected_agents(args))
+    assert list(curves) == [("swimmer", "ppo"), ("swimmer", "expand_all")]
+    np.testing.assert_array_equal(curves["swimmer", "ppo"][0], [2048, 4096])
+    np.testing.assert_array_equal(curves["swimmer", "ppo"][1], [[1, 2], [3, 4]])
+    # The newer file's expand-all replaces the older one's.
+    np.testing.assert_array_equal(curves["swimmer", "expand_all"][1], [[np.nan, 5], [6, 7]])
+    script.main(args)
+    # Swimmer's row only: HalfCheetah has no curves in these files.
+    assert matplotlib.image.imread(tmp_path / "results" / "figure4.png").shape[:2] == (385, 1760)
+
+
 class FinishedProcess:
     """Stands for a training process that has already exited with status 0."""
 
