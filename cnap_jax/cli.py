@@ -9,6 +9,8 @@ observation statistics). `--resume RUN_DIR` continues a run from its newest good
 `--lane-samplers` also `lanes`, the same per sampler), `train_seconds` (the training chunks
 of this process only) and `resumed_at_update` (the update this process started from; 0 for
 a new run), so a resumed run's `train_seconds` is not mistaken for the whole run's.
+`processes.jsonl` has a line per training process of the run (`resumed_at_update`,
+`device`, `jax`, `started`): a run resumed on other machines says so.
 """
 
 from __future__ import annotations
@@ -274,6 +276,10 @@ def train_in_chunks(
     return states, elapsed
 
 
+PROCESSES_FILE = "processes.jsonl"
+"""A run folder's record of the training processes that trained it, one JSON line each."""
+
+
 def train_run(
     trainer: Trainer,
     run_dir: Path,
@@ -307,6 +313,11 @@ def train_run(
     run_dir.mkdir(parents=True, exist_ok=True)
     if resume is None:
         _write_atomically(run_dir / "config.json", json.dumps(config_to_json(config), indent=2))
+    with (run_dir / PROCESSES_FILE).open("a") as processes:
+        processes.write(json.dumps({
+            "resumed_at_update": 0 if resume is None else resume.step, "device": jax.devices()[0].device_kind,
+            "jax": jax.__version__, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        }) + "\n")
     keys = train_keys(config)
     layout = make_layout(trainer, keys, make_mesh(devices), parallel)
     checkpointer = RunCheckpointer(run_dir, config, settings)

@@ -223,11 +223,24 @@ class Curve:
     evaluation: dict
     """eval.json's `greedy` / `sampled` summaries (empty while unfinished)."""
     card: str
-    """The device the run trained on."""
+    """The devices the run trained on."""
     wall_seconds: float
     """Every process of the run, summed over the device calls it was spread over."""
     lanes: int
     """Agents trained in the same run (their lanes share `wall_seconds`)."""
+
+
+def card_of_run(run_dir: Path, evaluation: dict) -> str:
+    """The devices that trained a run, in order ('A + B': resumed on another), from its processes.jsonl.
+
+    Run folders from before that file have only eval.json's device, that of the evaluating process.
+    """
+    from cnap_jax.cli import PROCESSES_FILE
+
+    processes = run_dir / PROCESSES_FILE
+    if not processes.exists():
+        return evaluation.get("device", "n/a")
+    return " + ".join(dict.fromkeys(json.loads(line)["device"] for line in processes.read_text().splitlines()))
 
 
 def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
@@ -245,7 +258,7 @@ def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     evaluation = json.loads((run_dir / "eval.json").read_text()) if (run_dir / "eval.json").exists() else {}
     segments = args.runs_dir / f"{run_name(env, agent)}.segments.jsonl"
     wall = sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()) if segments.exists() else float("nan")
-    card = evaluation.get("device", "n/a")
+    card = card_of_run(run_dir, evaluation)
     if agent != LANES:
         return {agent: Curve(metrics["update"], steps, returns, evaluation, card, wall, 1)}
     lanes = config_from_json(json.loads((run_dir / "config.json").read_text())).seeds_by_sampler()

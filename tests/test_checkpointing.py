@@ -128,6 +128,9 @@ def test_corrupt_and_partial_checkpoints_fall_back_and_resume(tmp_path, tmp_path
     assert_trees_equal(final_state(reference), final_state(run_dir))
     resumed_at = lambda folder: json.loads((folder / "eval.json").read_text())["resumed_at_update"]  # noqa: E731
     assert (resumed_at(reference), resumed_at(run_dir)) == (0, good)
+    processes = [json.loads(line) for line in (run_dir / "processes.jsonl").read_text().splitlines()]
+    assert [process["resumed_at_update"] for process in processes] == [0, good]
+    assert processes[1]["device"] == jax.devices()[0].device_kind
     assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
     # Nothing written is lost: the rejected steps were moved aside, byte for byte.
     set_aside = {path.name.split("-")[0]: path for path in (run_dir / "rejected_checkpoints").iterdir()}
