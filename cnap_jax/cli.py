@@ -315,8 +315,8 @@ def train_run(
         _write_atomically(run_dir / "config.json", json.dumps(config_to_json(config), indent=2))
     with (run_dir / PROCESSES_FILE).open("a") as processes:
         processes.write(json.dumps({
-            "resumed_at_update": 0 if resume is None else resume.step, "device": jax.devices()[0].device_kind,
-            "jax": jax.__version__, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "resumed_at_update": 0 if resume is None else resume.step, **_machine(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }) + "\n")
     keys = train_keys(config)
     layout = make_layout(trainer, keys, make_mesh(devices), parallel)
@@ -349,7 +349,7 @@ def train_run(
              **({"lanes": {sampler: {mode: summarize(r[seeds]) for mode, r in returns.items()} for sampler, seeds in lanes.items()}}
                 if lanes else {}),
              "train_seconds": train_seconds, "resumed_at_update": 0 if resume is None else resume.step,
-             "jax": jax.__version__, "device": jax.devices()[0].device_kind},
+             **_machine()},
             indent=2,
         ),
     )
@@ -365,6 +365,11 @@ def train_run(
         exporter.save(run_dir / "params", {"params": states.params, "obs_stats": states.obs_stats}, force=True)
     print(f"trained in {train_seconds:.1f} s; run folder: {run_dir}")
     return states, returns
+
+
+def _machine() -> dict[str, str]:
+    """What this process trains with, as eval.json and processes.jsonl record it."""
+    return {"jax": jax.__version__, "device": jax.devices()[0].device_kind}
 
 
 def _write_atomically(path: Path, text: str) -> None:

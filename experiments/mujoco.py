@@ -338,8 +338,9 @@ def read_curves(paths: tuple[Path, ...], selected: list[tuple[str, str]]) -> dic
     curves = {}
     for key in (pair for pair in selected if pair in rows):
         seeds = rows[key]
-        updates = sorted(seeds[min(seeds)])
-        steps = np.array([seeds[min(seeds)][update][0] for update in updates])
+        first_seed = seeds[min(seeds)]
+        updates = sorted(first_seed)
+        steps = np.array([first_seed[update][0] for update in updates])
         returns = np.array([[seeds[seed][update][1] for update in updates] for seed in sorted(seeds)])
         curves[key] = steps, returns
     return curves
