@@ -1,0 +1,169 @@
+"""Where CNAP's time goes, beside the PPO Baseline, on one device.
+
+For the same env, batch and widths as `throughput.py` (default: humanoid, the `fast` preset's
+2048 envs, 10,240-sample minibatches, N = 11, K = 10):
+
+* compile: seconds to lower and to compile (AOT, `jit(...).lower(...).compile()`) the whole
+  `Trainer.run` program of one update, for PPO and for CNAP at each `--gnn-steps`;
+* parts: milliseconds of the jitted, vmapped pieces of one CNAP forward pass over the
+  rollout's batch of observations (encoder + tree growth, executor rounds, heads), of the
+  whole forward pass, and of one minibatch gradient step, beside PPO's;
+* kernels: instructions of the optimized program of one minibatch step outside loops
+  (fusions, library calls, copies), a proxy for the kernels it launches.
+
+  python benchmarks/cnap_profile.py --json-out profile.json [--trace-dir DIR]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import re
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tyro
+from throughput import benchmark_config
+
+from cnap_jax.cnap import CNAPNetwork, execute_tree
+from cnap_jax.train import Batch, OptimizationState, make_train, minibatch_step
+
+# Instructions that move no data or only name a buffer: they launch nothing.
+FREE_OPCODES = {"parameter", "constant", "tuple", "get-tuple-element", "bitcast", "after-all", "partition-id"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    """Profile settings."""
+
+    env: str = "humanoid"
+    """Environment."""
+    num_envs: int = 2048
+    """Parallel environments: the batch of one rollout step."""
+    unroll_length: int = 160
+    """Steps per env per rollout (sets the update's batch, so the minibatch size)."""
+    num_minibatches: int = 32
+    """Minibatches per epoch."""
+    sampler: str = "manual_gaussian"
+    """CNAP neighbour sampler."""
+    neighbours: int = 10
+    """K."""
+    gnn_steps: tuple[int, ...] = (1, 2)
+    """Tree depths to profile."""
+    repeats: int = 20
+    """Timed calls per part (after one compiling call); the median is reported."""
+    trace_dir: str | None = None
+    """Also write a `jax.profiler` trace of CNAP's minibatch step here (TensorBoard / Perfetto)."""
+    json_out: str | None = None
+    """Also write the results as JSON here."""
+
+
+def median_milliseconds(fn, *args, repeats: int) -> float:
+    """Median wall time of `fn(*args)` over `repeats` calls, after one call that compiles."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
+
+
+def launched_instructions(compiled_text: str) -> dict[str, int]:
+    """Counts the optimized ENTRY computation's instructions by opcode, leaving out those that launch nothing."""
+    entry = compiled_text[compiled_text.index("\nENTRY"):]
+    entry = entry[: entry.index("\n}")]
+    counts: dict[str, int] = {}
+    for opcode in re.findall(r"=\s*[^=]*?\s([a-z][a-z0-9-]*)\(", entry):
+        if opcode not in FREE_OPCODES:
+            counts[opcode] = counts.get(opcode, 0) + 1
+    return dict(sorted(counts.items(), key=lambda item: -item[1]))
+
+
+def compile_seconds(trainer) -> dict[str, float]:
+    """Seconds to lower and to compile one update of `trainer.run`."""
+    state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
+    start = time.perf_counter()
+    lowered = jax.jit(functools.partial(trainer.run, num_updates=1)).lower(state)
+    lowered_at = time.perf_counter()
+    lowered.compile()
+    return {"lower_s": lowered_at - start, "compile_s": time.perf_counter() - lowered_at}
+
+
+def minibatch(trainer, params, size: int, key: jax.Array) -> Batch:
+    """A minibatch of `size` random observations, keys and bins, shaped as the update sees them."""
+    obs_key, agent_key, bins_key = jax.random.split(key, 3)
+    observation_size, action_dim = trainer.env.observation_size, trainer.env.action_spec.dim
+    obs = jax.random.normal(obs_key, (size, observation_size))
+    bins = jax.random.randint(bins_key, (size, action_dim), 0, trainer.config.agent.num_bins)
+    zeros = jnp.zeros((size,))
+    return Batch(obs=obs, agent_key=jax.random.split(agent_key, size), bins=bins, log_prob=zeros, value=zeros,
+                 next_obs=obs, advantage=jax.random.normal(key, (size,)), target=zeros)
+
+
+def profile_agent(trainer, args: Args) -> dict:
+    """Forward-pass and minibatch-step timings and the minibatch step's instruction count."""
+    agent, config = trainer.agent, trainer.config
+    params = agent.init(jax.random.PRNGKey(0), trainer.env.observation_size)
+    batch = minibatch(trainer, params, config.ppo.minibatch_size, jax.random.PRNGKey(1))
+    rollout_obs, rollout_keys = batch.obs[: args.num_envs], batch.agent_key[: args.num_envs]
+    forward = jax.jit(jax.vmap(agent.apply, in_axes=(None, 0, 0)))
+    step = jax.jit(functools.partial(minibatch_step, agent=agent, optimizer=trainer.optimizer, config=config))
+    optimization = OptimizationState(params=params, opt_state=trainer.optimizer.init(params), key=jax.random.PRNGKey(2))
+    result = {
+        "forward_ms": median_milliseconds(forward, params, rollout_obs, rollout_keys, repeats=args.repeats),
+        "minibatch_step_ms": median_milliseconds(step, optimization, batch, repeats=args.repeats),
+        "minibatch_step_instructions": launched_instructions(step.lower(optimization, batch).compile().as_text()),
+    }
+    if config.agent.kind == "cnap":
+        result.update(cnap_parts(agent, params, rollout_obs, rollout_keys, args))
+        if args.trace_dir:
+            with jax.profiler.trace(args.trace_dir):
+                jax.block_until_ready(step(optimization, batch))
+    return result
+
+
+def cnap_parts(agent, params, obs: jax.Array, keys: jax.Array, args: Args) -> dict[str, float]:
+    """Milliseconds of the forward pass's three parts over `obs [B, O]`."""
+    grow = jax.jit(jax.vmap(functools.partial(agent.network.apply, method=CNAPNetwork.grow_tree), in_axes=(None, 0, 0)))
+    tree = grow(params, obs, keys)
+    execute = jax.jit(jax.vmap(execute_tree, in_axes=(None, 0, 0)))
+    root = execute(agent.processor_params, tree.node_latents, tree.edge_latents)
+    read_out = jax.jit(jax.vmap(functools.partial(agent.network.apply, method=CNAPNetwork.read_out), in_axes=(None, 0, 0)))
+    return {
+        "grow_tree_ms": median_milliseconds(grow, params, obs, keys, repeats=args.repeats),
+        "execute_tree_ms": median_milliseconds(execute, agent.processor_params, tree.node_latents, tree.edge_latents,
+                                               repeats=args.repeats),
+        "read_out_ms": median_milliseconds(read_out, params, tree.embedding, root, repeats=args.repeats),
+    }
+
+
+def main(args: Args) -> None:
+    device = jax.devices()[0]
+    results = {"args": dataclasses.asdict(args), "device": device.device_kind, "jax": jax.__version__, "agents": {}}
+    variants = [("ppo", 1)] + [("cnap", depth) for depth in args.gnn_steps]
+    for agent, depth in variants:
+        config = benchmark_config(args.env, agent, args.sampler, args.num_envs, args.unroll_length, 8,
+                                  args.num_minibatches, 1, neighbours=args.neighbours, gnn_steps=depth)
+        trainer = make_train(config)
+        name = agent if agent == "ppo" else f"cnap_d{depth}"
+        measured = compile_seconds(trainer) | profile_agent(trainer, dataclasses.replace(
+            args, trace_dir=f"{args.trace_dir}/{name}" if args.trace_dir else None))
+        results["agents"][name] = measured
+        # Printed as soon as measured, so a run cut short keeps what it has.
+        print(json.dumps({name: measured}), flush=True)
+    ppo = results["agents"]["ppo"]
+    results["minibatch_step_over_ppo"] = {
+        name: part["minibatch_step_ms"] / ppo["minibatch_step_ms"] for name, part in results["agents"].items()}
+    print(json.dumps(results, indent=2))
+    if args.json_out:
+        with open(args.json_out, "w") as file:
+            json.dump(results, file, indent=2, default=np.asarray)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
