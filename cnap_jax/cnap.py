@@ -13,6 +13,10 @@ For one observation (unbatched; the PPO loop vmaps):
    to X_s `[k]`.
 4. Linear policy (D x N logits) and value heads read [z, X_s].
 
+Two ablations (`CNAPNetwork.planning`): 'zeroed' grows the tree but the heads read [z, 0]
+(same parameters at initialization as CNAP's), and 'none' grows no tree and the heads read z
+alone: the PPO Baseline with CNAP's pre-trained encoder and TransE loss.
+
 The transition model is trained with the PPO loss's gradients and a TransE contrastive loss
 on the rollout's (s, a, s') (`auxiliary_loss`).
 """
@@ -112,12 +116,16 @@ class CNAPNetwork(nn.Module):
     embedding_size: int
     transition_hidden_size: int
     executor_hidden_size: int
+    policy_init: str = "orthogonal"
+    """Init of the policy head (`PolicyValueHeads.policy_init`)."""
+    planning: str = "executor"
+    """What the heads read beside z: 'executor' X_s, 'zeroed' zeros, 'none' nothing (no tree)."""
 
     def setup(self):
         tree = self.tree
         self.encoder = Encoder(self.hidden_size, self.embedding_size)
         self.transition = Transition(self.transition_hidden_size, self.embedding_size)
-        self.heads = PolicyValueHeads(tree.action_dim, tree.num_bins)
+        self.heads = PolicyValueHeads(tree.action_dim, tree.num_bins, self.policy_init)
         self.node_projection = nn.Dense(self.executor_hidden_size)
         self.edge_projection = SharedInputDense(self.executor_hidden_size, shared_first=False)
         self.output_projection = nn.Dense(self.embedding_size)
@@ -207,12 +215,23 @@ class CNAPNetwork(nn.Module):
             diagnostics=diagnostics,
         )
 
-    def read_out(self, z: jax.Array, root_latent: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """Policy logits `[D, N]` and value `[]` from z `[k]` and the executed root latent `[H]`."""
-        return self.heads(jnp.concatenate([z, self.output_projection(root_latent)]))
+    def read_out(self, z: jax.Array, root_latent: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+        """Policy logits `[D, N]` and value `[]` from z `[k]` and the executed root latent `[H]`
+        (None: the executor's output zeroed, the heads read [z, 0])."""
+        planned = jnp.zeros_like(z) if root_latent is None else self.output_projection(root_latent)
+        return self.heads(jnp.concatenate([z, planned]))
+
+    def read_embedding(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Policy logits `[D, N]` and value `[]` from z alone (`planning` 'none')."""
+        return self.heads(self.encoder(obs))
 
     def __call__(self, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Initializes every parameter (the executor's rounds are left out: they are frozen)."""
+        if self.planning == "none":
+            tree = self.tree
+            # The transition model, trained by the TransE loss alone, needs its parameters.
+            self.next_embedding(self.encoder(obs)[None], jnp.zeros((1, 1, tree.action_dim, tree.num_bins)))
+            return self.read_embedding(obs)
         planning_tree = self.grow_tree(obs, key)
         return self.read_out(planning_tree.embedding, planning_tree.node_latents[0][0])
 
@@ -298,9 +317,14 @@ class CNAPAgent:
         return params
 
     def apply(self, params: Params, obs: jax.Array, key: jax.Array) -> AgentOutput:
+        if self.network.planning == "none":
+            logits, value = self.network.apply(params, obs, method=CNAPNetwork.read_embedding)
+            return AgentOutput(logits=logits, value=value, aux={})
         planning_tree = self.network.apply(params, obs, key, method=CNAPNetwork.grow_tree)
-        frozen = jax.lax.stop_gradient(self.processor_params)
-        root_latent = execute_tree(frozen, planning_tree.node_latents, planning_tree.edge_latents)
+        root_latent = None
+        if self.network.planning == "executor":
+            frozen = jax.lax.stop_gradient(self.processor_params)
+            root_latent = execute_tree(frozen, planning_tree.node_latents, planning_tree.edge_latents)
         logits, value = self.network.apply(params, planning_tree.embedding, root_latent, method=CNAPNetwork.read_out)
         return AgentOutput(logits=logits, value=value, aux=planning_tree.diagnostics)
 

@@ -13,9 +13,11 @@ from pathlib import Path
 import numpy as np
 
 AGENTS = ("ppo", "cnap")
-EXECUTORS = ("erdos_renyi", "binary")
+EXECUTORS = ("erdos_renyi", "binary", "cartpole_tree")
 SAMPLERS = ("expand_all", "manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling", "uniform")
-PRESETS = ("paper", "fast")
+PRESETS = ("paper", "fast", "authors")
+POLICY_HEAD_INITS = ("orthogonal", "pytorch")
+PLANNING = ("executor", "zeroed", "none")
 MUJOCO_ENVS = ("swimmer", "halfcheetah", "humanoid", "humanoidstandup", "ant", "hopper", "walker2d")
 ENVS = ("mountaincar",) + MUJOCO_ENVS
 
@@ -99,7 +101,7 @@ class AgentConfig:
     embedding_size: int = 64
     """k, size of the state embedding."""
     executor: str = "erdos_renyi"
-    """CNAP: pre-trained executor, 'erdos_renyi' (CNAP-R), 'binary' (CNAP-B), or the directory of one."""
+    """CNAP: pre-trained executor, 'erdos_renyi' (CNAP-R), 'binary' (CNAP-B, our 20-state line), 'cartpole_tree' (CNAP-B, the authors' depth-10 binary tree), or the directory of one."""
     sampler: str = "manual_gaussian"
     """CNAP: neighbour sampler (expand_all, manual_gaussian, learned_gaussian, reuse_policy, learned_sampling, uniform)."""
     lane_samplers: tuple[str, ...] = ()
@@ -126,6 +128,10 @@ class AgentConfig:
     """CNAP: epochs of that pre-training."""
     pretrain_minibatch_size: int = 1024
     """CNAP: minibatch size of that pre-training."""
+    policy_head_init: str = "orthogonal"
+    """Init of the policy head: 'orthogonal' (gain 0.01, bias 0) or 'pytorch' (torch.nn.Linear's default: weight and bias U(+-1/sqrt(fan_in)), as the authors' code)."""
+    planning: str = "executor"
+    """CNAP: what the heads read beside z: 'executor' the executed tree (CNAP), 'zeroed' zeros in its place (the planning ablation: heads see [z, 0]), 'none' nothing (no tree: the PPO Baseline with CNAP's pre-trained encoder and TransE loss, the authors' baseline)."""
 
     @property
     def samplers(self) -> tuple[str, ...]:
@@ -205,6 +211,16 @@ def validate(config: TrainConfig) -> None:
         (config.agent.gumbel_temperature > 0, f"agent.gumbel_temperature must be positive; got {config.agent.gumbel_temperature}."),
         (config.agent.pretrain_episodes >= 0, f"agent.pretrain_episodes must be non-negative; got {config.agent.pretrain_episodes}."),
         (config.agent.pretrain_minibatch_size >= 1, f"agent.pretrain_minibatch_size must be positive; got {config.agent.pretrain_minibatch_size}."),
+        # The ablation options of issue 25.
+        (
+            config.agent.policy_head_init in POLICY_HEAD_INITS,
+            f"agent.policy_head_init must be one of {', '.join(POLICY_HEAD_INITS)}; got {config.agent.policy_head_init!r}.",
+        ),
+        (config.agent.planning in PLANNING, f"agent.planning must be one of {', '.join(PLANNING)}; got {config.agent.planning!r}."),
+        (
+            config.agent.planning == "executor" or config.agent.kind == "cnap",
+            f"agent.planning {config.agent.planning!r} ablates CNAP's executor and needs agent.kind cnap; got {config.agent.kind!r}.",
+        ),
         (config.agent.hidden_size >= 1, f"agent.hidden_size must be positive; got {config.agent.hidden_size}."),
         (config.agent.embedding_size >= 1, f"agent.embedding_size must be positive; got {config.agent.embedding_size}."),
         (
@@ -251,11 +267,15 @@ def preset(env: str, name: str = "paper") -> TrainConfig:
     5 parallel episodes of 999 steps, 1 epoch, lr 1e-3, value coefficient 1, entropy 0.01,
     10 bins; on MuJoCo 1e6 steps, one env, 2048-step rollouts, 10 epochs x 32 minibatches,
     11 bins. `fast` is massively parallel for a GPU, like Brax's own PPO settings.
+    `authors` is `paper` changed wherever the authors' released code differs at the level of
+    a config field (`authors_changes`).
     """
     if env not in ENVS:
         raise ConfigError(f"env must be one of {', '.join(ENVS)}; got {env!r}.")
     if name not in PRESETS:
         raise ConfigError(f"preset must be one of {', '.join(PRESETS)}; got {name!r}.")
+    if name == "authors":
+        return authors_changes(preset(env, "paper"))
     if env == "mountaincar":
         # CNAP on MountainCar expands all 10 actions and pre-trains its transition model on
         # 1000 random episodes, as the authors' code does.
@@ -286,3 +306,23 @@ def preset(env: str, name: str = "paper") -> TrainConfig:
                 gamma=0.97, entropy_coef=1e-3,
             )
     return TrainConfig(env=env, agent=agent, ppo=ppo)
+
+
+def authors_changes(config: TrainConfig) -> TrainConfig:
+    """`config` with the settings of the authors' released code where they are config fields.
+
+    Adam at its default lr of 1e-3 and eps of 1e-8, constant (their --lr flag is ignored, and
+    lr decay is off); Monte Carlo returns (GAE off: lambda 1); no observation or reward
+    normalization; PyTorch's default init of the policy head; on MountainCar their TransE
+    hidden size of 16 and TransE pre-training minibatch of 128. Their other differences are
+    not config fields and stay ours: our tanh on the encoder's output (theirs has none), the
+    LayerNorm's place in the transition model, our two-layer message function (theirs: one
+    layer), our bootstrapping at the time limit (theirs treats it as a terminal state), and
+    their executor pre-trained with sum aggregation but run with max (which we take for a bug).
+    """
+    agent = dataclasses.replace(config.agent, policy_head_init="pytorch")
+    if config.env == "mountaincar":
+        agent = dataclasses.replace(agent, transition_hidden_size=16, pretrain_minibatch_size=128)
+    ppo = dataclasses.replace(config.ppo, learning_rate=1e-3, anneal_learning_rate=False, adam_eps=1e-8, gae_lambda=1.0)
+    normalization = dataclasses.replace(config.normalization, observations=False, rewards=False)
+    return dataclasses.replace(config, agent=agent, ppo=ppo, normalization=normalization)

@@ -87,15 +87,33 @@ class Encoder(nn.Module):
         return x
 
 
+def pytorch_linear_init(fan_in: int) -> tuple[nn.initializers.Initializer, nn.initializers.Initializer]:
+    """The kernel and bias initializers of torch.nn.Linear's default: both U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+
+    PyTorch draws the weight with kaiming_uniform(a=sqrt(5)), whose bound is
+    sqrt(6 / ((1 + a^2) fan_in)) = 1/sqrt(fan_in), and the bias with that same bound.
+    """
+    bound = 1.0 / np.sqrt(fan_in)
+    uniform = lambda key, shape, dtype=jnp.float32: jax.random.uniform(key, shape, dtype, -bound, bound)  # noqa: E731
+    return uniform, uniform
+
+
 class PolicyValueHeads(nn.Module):
     """Linear policy head (D*N logits) and linear value head on features `[..., F]`."""
 
     action_dim: int
     num_bins: int
+    policy_init: str = "orthogonal"
+    """'orthogonal' (gain 0.01, bias 0) or 'pytorch' (`pytorch_linear_init`)."""
 
     @nn.compact
     def __call__(self, features: jax.Array) -> tuple[jax.Array, jax.Array]:
-        logits = nn.Dense(self.action_dim * self.num_bins, kernel_init=orthogonal(0.01), name="policy")(features)
+        kernel_init, bias_init = (
+            pytorch_linear_init(features.shape[-1])
+            if self.policy_init == "pytorch"
+            else (orthogonal(0.01), nn.initializers.zeros_init())
+        )
+        logits = nn.Dense(self.action_dim * self.num_bins, kernel_init=kernel_init, bias_init=bias_init, name="policy")(features)
         value = nn.Dense(1, kernel_init=orthogonal(1.0), name="value")(features)
         return logits.reshape(features.shape[:-1] + (self.action_dim, self.num_bins)), value[..., 0]
 
@@ -107,11 +125,12 @@ class BaselineNetwork(nn.Module):
     num_bins: int
     hidden_size: int
     embedding_size: int
+    policy_init: str = "orthogonal"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         embedding = Encoder(self.hidden_size, self.embedding_size, name="encoder")(obs)
-        return PolicyValueHeads(self.action_dim, self.num_bins, name="heads")(embedding)
+        return PolicyValueHeads(self.action_dim, self.num_bins, self.policy_init, name="heads")(embedding)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,10 +141,12 @@ class BaselineAgent:
     num_bins: int
     hidden_size: int
     embedding_size: int
+    policy_init: str = "orthogonal"
+    """Init of the policy head (`PolicyValueHeads.policy_init`)."""
 
     @property
     def network(self) -> BaselineNetwork:
-        return BaselineNetwork(self.action_dim, self.num_bins, self.hidden_size, self.embedding_size)
+        return BaselineNetwork(self.action_dim, self.num_bins, self.hidden_size, self.embedding_size, self.policy_init)
 
     def init(self, key: jax.Array, observation_size: int, lane: jax.Array | int = 0) -> Params:
         del lane  # One variant.

@@ -134,7 +134,12 @@ class OptimizationState:
 
 
 def make_agent(config: TrainConfig, action_dim: int) -> Agent:
-    """The agent named by `config.agent.kind`; CNAP loads its pre-trained executor here."""
+    """The agent named by `config.agent.kind`; CNAP loads its pre-trained executor here.
+
+    The baseline with CNAP's pre-trained encoder and TransE loss but no executor (the authors'
+    PPO baseline, `include_transe=True`) is the CNAP agent with `agent.planning` 'none': the
+    same pre-training and auxiliary loss, and heads on z alone.
+    """
     agent = config.agent
     if agent.kind == "ppo":
         return BaselineAgent(
@@ -142,6 +147,7 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
             num_bins=agent.num_bins,
             hidden_size=agent.hidden_size,
             embedding_size=agent.embedding_size,
+            policy_init=agent.policy_head_init,
         )
     width = agent.tree_width(action_dim)
     if agent.samplers == ("expand_all",) and width > agent.expand_all_limit:
@@ -169,6 +175,8 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
         embedding_size=agent.embedding_size,
         transition_hidden_size=agent.transition_hidden_size,
         executor_hidden_size=manifest["hidden"],
+        policy_init=agent.policy_head_init,
+        planning=agent.planning,
     )
     return CNAPAgent(
         network=network,

@@ -290,3 +290,34 @@ def test_a_lanes_trainer_needs_each_seed_s_lane():
         jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
     with pytest.raises(ConfigError, match="multiple"):
         trainer.lanes(3)
+
+
+def test_zeroed_executor_output_keeps_cnap_s_parameters_and_the_heads_read_z_and_zeros():
+    trainer, zeroed = make_train(cnap_config("expand_all")), make_train(cnap_config("expand_all", planning="zeroed"))
+    key, obs = jax.random.PRNGKey(2), jnp.array([0.3, -0.01])
+    params = trainer.agent.init(key, 2)
+    chex.assert_trees_all_equal(params, zeroed.agent.init(key, 2))
+    output = zeroed.agent.apply(params, obs, key)
+    z = trainer.agent.network.apply(params, obs, method=lambda module, o: module.encoder(o))
+    logits, value = trainer.agent.network.apply(params, jnp.concatenate([z, jnp.zeros_like(z)]), method=lambda module, f: module.heads(f))
+    np.testing.assert_allclose(output.logits, logits, rtol=1e-6)
+    np.testing.assert_allclose(output.value, value, rtol=1e-6)
+    assert not np.allclose(trainer.agent.apply(params, obs, key).logits, output.logits)
+
+
+def test_planning_none_is_the_baseline_on_z_with_the_transe_loss_and_pretraining():
+    trainer = make_train(cnap_config("expand_all", planning="none", pretrain_episodes=3, pretrain_epochs=1, pretrain_minibatch_size=4))
+    params = trainer.agent.init(jax.random.PRNGKey(0), 2)
+    assert set(params["params"]) == {"encoder", "transition", "heads"}
+    assert params["params"]["heads"]["policy"]["kernel"].shape == (8, 5)
+    state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    assert np.isfinite(metrics["loss/transition_pos"]).all() and (metrics["loss/transition_pos"] > 0).all()
+    assert np.isfinite(metrics["loss/total"]).all()
+
+
+def test_planning_ablations_need_the_cnap_agent():
+    config = cnap_config(planning="zeroed")
+    with pytest.raises(ConfigError, match="agent.planning"):
+        make_train(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="ppo")))
+    with pytest.raises(ConfigError, match="agent.planning"):
+        make_train(cnap_config(planning="off"))

@@ -59,3 +59,21 @@ def test_config_knows_every_registered_env():
     from cnap_jax.envs import ENV_NAMES
 
     assert set(ENVS) == set(ENV_NAMES)
+
+
+def test_authors_preset_is_paper_with_the_authors_code_settings():
+    paper, authors = preset("mountaincar", "paper"), preset("mountaincar", "authors")
+    assert authors.ppo.learning_rate == 1e-3 and not authors.ppo.anneal_learning_rate
+    assert authors.ppo.adam_eps == 1e-8 and authors.ppo.gae_lambda == 1.0
+    assert not authors.normalization.observations and not authors.normalization.rewards
+    assert authors.agent.policy_head_init == "pytorch"
+    assert authors.agent.transition_hidden_size == 16 and authors.agent.pretrain_minibatch_size == 128
+    assert dataclasses.replace(authors.ppo, anneal_learning_rate=True, adam_eps=1e-5, gae_lambda=0.95) == paper.ppo
+    assert (paper.agent.policy_head_init, paper.agent.planning) == ("orthogonal", "executor")
+
+
+@pytest.mark.parametrize("field, value", [("policy_head_init", "xavier"), ("planning", "half")])
+def test_bad_ablation_options_are_refused(field, value):
+    config = preset("mountaincar")
+    with pytest.raises(ConfigError, match=f"agent.{field}"):
+        validate(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="cnap", **{field: value})))

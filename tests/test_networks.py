@@ -1,10 +1,10 @@
-"""The orthogonal initializer keeps flax's matrices when vmapped over seeds."""
+"""The initializers: orthogonal keeps flax's matrices when vmapped over seeds; the policy head's two inits."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cnap_jax.networks import flax_orthogonal, orthogonal
+from cnap_jax.networks import PolicyValueHeads, flax_orthogonal, orthogonal
 
 
 def test_vmapped_orthogonal_init_equals_flax_one_seed_at_a_time():
@@ -14,3 +14,15 @@ def test_vmapped_orthogonal_init_equals_flax_one_seed_at_a_time():
     np.testing.assert_array_equal(vmapped, one_at_a_time)
     gram = jnp.einsum("sij,sik->sjk", vmapped, vmapped)
     np.testing.assert_allclose(gram, np.broadcast_to(1.5**2 * np.eye(5), gram.shape), atol=1e-5)
+
+
+def test_pytorch_policy_head_init_is_torch_linear_s_uniform_and_the_default_is_orthogonal():
+    features = jnp.ones((16,))
+    pytorch = PolicyValueHeads(1, 400, "pytorch").init(jax.random.PRNGKey(0), features)["params"]["policy"]
+    bound = 1 / np.sqrt(16)
+    for leaf in (pytorch["kernel"], pytorch["bias"]):
+        assert np.abs(leaf).max() <= bound and np.abs(leaf).max() > 0.95 * bound
+        np.testing.assert_allclose(np.var(leaf), bound**2 / 3, rtol=0.1)
+    ours = PolicyValueHeads(1, 400).init(jax.random.PRNGKey(0), features)["params"]["policy"]
+    np.testing.assert_array_equal(ours["bias"], 0)
+    np.testing.assert_allclose(ours["kernel"] @ ours["kernel"].T, 0.01**2 * np.eye(16), atol=1e-9)
