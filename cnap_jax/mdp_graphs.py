@@ -25,21 +25,30 @@ on that set normalized per (state, action):
   test generalization beyond the two training types.
 
 Rewards are drawn from U[0, 1] for every valid (s, a).
+
+Beside the random types, ``cartpole_tree_mdp`` builds one fixed MDP: the authors' "cartpole
+graph", the graph of their CNAP-B executor (``cnap_jax/executors/cartpole_tree``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import Callable
 
 import chex
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 GRAPH_TYPES = ("erdos_renyi", "binary", "line", "grid", "star", "tree")
 
 # The two actions of a `binary` graph move left and right along the line.
 BINARY_NUM_ACTIONS = 2
+
+DENSE_MAX_STATES = 256
+"""Above this many states, `expected_successor` sums over the edges instead of a dense table."""
 
 
 @flax.struct.dataclass
@@ -103,8 +112,16 @@ def expected_successor(graph: MDPGraph, state_features: jax.Array) -> jax.Array:
 
     Returns:
       [S, A, ...] sum over s' of p(s' | s, a) x(s'); 0 for padding (s, a).
+      Graphs of more than ``DENSE_MAX_STATES`` states sum over their edges instead.
     """
     chex.assert_axis_dimension(state_features, 0, graph.num_states)
+    if graph.num_states > DENSE_MAX_STATES:
+        # The dense table grows as S^2 A: for the 1679-state cartpole tree it would hold 5.6M
+        # entries for 3358 edges.
+        weights = graph.edges.reshape((-1,) + (1,) * (state_features.ndim - 1))
+        segments = graph.receivers * graph.num_actions + graph.edge_actions
+        summed = jax.ops.segment_sum(weights * state_features[graph.senders], segments, graph.num_states * graph.num_actions)
+        return summed.reshape((graph.num_states, graph.num_actions) + state_features.shape[1:])
     # HIGHEST precision: value iteration's targets must stay exact on accelerators
     # whose default float32 matrix product rounds to TF32.
     return jnp.tensordot(
@@ -310,4 +327,74 @@ def generate_mdp(
     rewards = jax.random.uniform(rewards_key, (max_states, max_actions))
     return graph_from_dense(
         transitions, rewards, discount, max_edges(graph_type, max_states, max_actions), node_mask
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class CartpoleTree:
+    """The settings of the authors' cartpole graph (their executor pre-training's defaults)."""
+
+    depth: int = 10
+    """Levels of children below the root; the last level is terminal."""
+    delta: float = 0.1
+    """Each action moves the position by +delta (action 0) or -delta (action 1) ..."""
+    acceleration: float = 0.05
+    """... after the position has drifted to position * (1 + acceleration)."""
+    threshold: float = 0.5
+    """A state whose position leaves [-threshold, threshold] is terminal."""
+
+
+@functools.cache
+def cartpole_tree_tables(tree: CartpoleTree = CartpoleTree()) -> tuple[np.ndarray, np.ndarray]:
+    """The authors' cartpole graph as numpy tables: successors `[S, 2]` int32 and rewards `[S, 2]`.
+
+    A binary tree grown from position 0: every non-terminal state has two children, one per
+    action. A terminal state (out of bounds, or on the last level) stays where it is under
+    both actions with reward 0; a non-terminal state's action earns 1 if it leads to a
+    non-terminal state, else 0. Depth 10 gives 1679 states (the bounds prune the tree).
+    """
+    positions, terminal, successors = [0.0], [False], {}
+    frontier = [0]
+    for level in range(tree.depth):
+        next_frontier = []
+        for state in frontier:
+            drifted = positions[state] * (1.0 + tree.acceleration)
+            successors[state] = []
+            for move in (tree.delta, -tree.delta):
+                child = len(positions)
+                positions.append(drifted + move)
+                terminal.append(level == tree.depth - 1 or abs(drifted + move) > tree.threshold)
+                successors[state].append(child)
+                if not terminal[child]:
+                    next_frontier.append(child)
+        frontier = next_frontier
+    states = np.arange(len(positions))
+    table = np.stack([successors.get(state, [state, state]) for state in states]).astype(np.int32)
+    is_terminal = np.asarray(terminal)
+    rewards = (~is_terminal[:, None] & ~is_terminal[table]).astype(np.float32)
+    return table, rewards
+
+
+def cartpole_tree_mdp(discount: float = 0.9, tree: CartpoleTree = CartpoleTree()) -> MDPGraph:
+    """The authors' cartpole graph (`cartpole_tree_tables`) as a deterministic MDP, one edge per (s, a).
+
+    Args:
+      discount: gamma.
+      tree: the tree's settings.
+
+    Returns:
+      The MDP, with S = the tree's states, A = 2 and E = 2 S; nothing is padded.
+    """
+    successors, rewards = cartpole_tree_tables(tree)
+    num_states, num_actions = successors.shape
+    return MDPGraph(
+        nodes=jnp.asarray(rewards),
+        edges=jnp.ones((num_states * num_actions,), jnp.float32),
+        senders=jnp.asarray(successors.reshape(-1)),
+        receivers=jnp.asarray(np.repeat(np.arange(num_states, dtype=np.int32), num_actions)),
+        edge_actions=jnp.asarray(np.tile(np.arange(num_actions, dtype=np.int32), num_states)),
+        node_mask=jnp.ones((num_states,), bool),
+        action_mask=jnp.ones((num_states, num_actions), bool),
+        edge_mask=jnp.ones((num_states * num_actions,), bool),
+        discount=jnp.asarray(discount, jnp.float32),
     )

@@ -1,6 +1,7 @@
 """Pretrains a value-iteration executor on random MDPs, and evaluates executors.
 
-``python -m cnap_jax.pretrain --graph erdos_renyi`` (or ``--graph binary``)
+``python -m cnap_jax.pretrain --graph erdos_renyi`` (or ``--graph binary``, or
+``--graph cartpole_tree``: the authors' one fixed cartpole graph, ``mdp_graphs.cartpole_tree_mdp``)
 trains an :class:`~cnap_jax.executor.Executor` teacher-forced per value-iteration
 step: every update draws fresh random MDPs (with 2 to 8 actions for Erdős–Rényi),
 computes their exact value-iteration trajectories ``v_0 .. v_T``, and draws steps
@@ -45,7 +46,7 @@ import tyro
 
 from cnap_jax.config import ConfigError
 from cnap_jax.executor import Executor, default_executor_root, init_executor, save_executor
-from cnap_jax.mdp_graphs import MDPGraph, generate_mdp
+from cnap_jax.mdp_graphs import MDPGraph, cartpole_tree_mdp, cartpole_tree_tables, generate_mdp
 from cnap_jax.value_iteration import bellman_backup, greedy_policy, value_iteration
 
 # Float32 matrix products on accelerators too, whose default TF32 rounding (about
@@ -54,21 +55,21 @@ from cnap_jax.value_iteration import bellman_backup, greedy_policy, value_iterat
 MATMUL_PRECISION = "highest"
 
 # The most actions of a training MDP when --num-actions is not given.
-DEFAULT_NUM_ACTIONS = {"erdos_renyi": 8, "binary": 2}
+DEFAULT_NUM_ACTIONS = {"erdos_renyi": 8, "binary": 2, "cartpole_tree": 2}
 
 
 @dataclasses.dataclass(frozen=True)
 class PretrainConfig:
     """Pretraining of a value-iteration executor."""
 
-    graph: Literal["erdos_renyi", "binary"] = "erdos_renyi"
-    """Type of the random training MDPs."""
+    graph: Literal["erdos_renyi", "binary", "cartpole_tree"] = "erdos_renyi"
+    """Type of the random training MDPs; cartpole_tree is one fixed MDP, the authors' CNAP-B graph."""
     out: Path | None = None
     """Directory for the checkpoint and manifest; None: the package's cnap_jax/executors/<graph>."""
     seed: int = 0
     """Seed of the parameters, the training MDPs and the held-out MDPs."""
     num_states: int = 20
-    """States of every training MDP."""
+    """States of every training MDP; unused by cartpole_tree, whose tree fixes them (1679)."""
     num_actions: int | None = None
     """Most actions of a training MDP; None: 8 for erdos_renyi (the authors' setting), 2 for binary (its only one)."""
     min_actions: int = 2
@@ -113,9 +114,9 @@ class PretrainConfig:
         for field, minimum in minimums.items():
             if getattr(self, field) < minimum:
                 raise ConfigError(f"{field} must be at least {minimum}, got {getattr(self, field)}.")
-        if self.graph == "binary" and (self.actions, self.min_actions) != (2, 2):
+        if self.graph in ("binary", "cartpole_tree") and (self.actions, self.min_actions) != (2, 2):
             raise ConfigError(
-                f"num_actions and min_actions must be 2 for binary graphs, got {self.actions} and {self.min_actions}."
+                f"num_actions and min_actions must be 2 for {self.graph} graphs, got {self.actions} and {self.min_actions}."
             )
         if self.actions < self.min_actions:
             raise ConfigError(f"num_actions must be at least min_actions ({self.min_actions}), got {self.actions}.")
@@ -139,6 +140,11 @@ class PretrainConfig:
         return DEFAULT_NUM_ACTIONS[self.graph] if self.num_actions is None else self.num_actions
 
     @property
+    def states(self) -> int:
+        """The number of states of the training MDPs."""
+        return len(cartpole_tree_tables()[0]) if self.graph == "cartpole_tree" else self.num_states
+
+    @property
     def out_dir(self) -> Path:
         """Where the executor is written."""
         return default_executor_root() / self.graph if self.out is None else self.out
@@ -158,8 +164,12 @@ def sample_graphs(
     """A batch of random MDPs (leading axis of every field).
 
     Each has ``num_states`` states and ``num_actions`` action slots, of which a
-    uniformly drawn number in [min_actions, num_actions] are real (all if None).
+    uniformly drawn number in [min_actions, num_actions] are real (all if None);
+    ``cartpole_tree`` gives copies of its one MDP, whatever the sizes and the key.
     """
+    if graph_type == "cartpole_tree":
+        graph = cartpole_tree_mdp(discount)
+        return jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, (num_graphs,) + leaf.shape), graph)
     graph_keys, actions_key = jax.random.split(key)
     low = num_actions if min_actions is None else min_actions
     real_actions = jax.random.randint(actions_key, (num_graphs,), low, num_actions + 1)
@@ -191,7 +201,7 @@ def teacher_forced_batch(
         graphs_key,
         config.graph,
         config.graphs_per_batch,
-        config.num_states,
+        config.states,
         config.actions,
         config.edge_probability,
         config.discount,
@@ -342,7 +352,7 @@ def held_out_graphs(config: PretrainConfig) -> MDPGraph:
         jax.random.fold_in(jax.random.key(config.seed), 1),
         config.graph,
         config.eval_graphs,
-        config.num_states,
+        config.states,
         config.actions,
         config.edge_probability,
         config.discount,
@@ -357,7 +367,7 @@ def main(config: PretrainConfig) -> dict:
     metrics = summarize(evaluate(params, held_out_graphs(config), config.vi_steps, config.vi_tolerance))
     manifest = {
         "graph_type": config.graph,
-        "num_states": config.num_states,
+        "num_states": config.states,
         "num_actions": config.actions,
         "hidden": config.hidden,
         "train_steps": config.train_steps,
@@ -367,7 +377,7 @@ def main(config: PretrainConfig) -> dict:
             for value in [getattr(config, field.name)]
         },
         "held_out": {
-            "graphs": f"{config.eval_graphs} x {config.num_states} states x {config.actions} actions",
+            "graphs": f"{config.eval_graphs} x {config.states} states x {config.actions} actions",
             "key": f"fold_in(key({config.seed}), 1)",
             "metrics": metrics,
         },

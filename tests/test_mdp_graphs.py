@@ -6,8 +6,12 @@ import numpy as np
 import pytest
 
 from cnap_jax.mdp_graphs import (
+    DENSE_MAX_STATES,
     GRAPH_TYPES,
+    CartpoleTree,
+    cartpole_tree_mdp,
     dense_transitions,
+    expected_successor,
     generate_mdp,
     graph_from_dense,
     max_edges,
@@ -145,3 +149,28 @@ def test_tolerance_freezes_converged_values():
     assert 40 < steps_run < 200
     np.testing.assert_array_equal(values[steps_run:], np.broadcast_to(values[steps_run], values[steps_run:].shape))
     assert np.max(np.abs(values[steps_run] - values[steps_run - 1])) <= 1e-3
+
+
+def test_cartpole_tree_is_the_authors_pruned_depth_10_binary_tree():
+    graph = cartpole_tree_mdp(0.9)
+    assert graph.num_states == 1679 and graph.num_actions == 2
+    successors = np.asarray(graph.senders).reshape(-1, 2)
+    np.testing.assert_array_equal(successors[:3], [[1, 2], [3, 4], [5, 6]])
+    terminal = np.all(successors == np.arange(graph.num_states)[:, None], axis=1)
+    rewards = np.asarray(graph.nodes)
+    np.testing.assert_array_equal(rewards[terminal], 0.0)
+    np.testing.assert_array_equal(rewards[~terminal], ~terminal[successors[~terminal]])
+    # Without pruning every level but the last would be full: 2^11 - 1 states.
+    assert cartpole_tree_mdp(0.9, CartpoleTree(depth=3, threshold=10.0)).num_states == 15
+    # The root earns 1 per step along the longest surviving path, then 0 forever.
+    values, _ = run_value_iteration(graph, 12)
+    longest = max(n for n in range(1, 11) if np.isclose(values[-1, 0], sum(0.9**t for t in range(n))))
+    assert 5 <= longest <= 9
+
+
+def test_large_graphs_take_the_expectation_over_their_edges():
+    graph = cartpole_tree_mdp(0.9)
+    assert graph.num_states > DENSE_MAX_STATES
+    features = jax.random.normal(jax.random.key(0), (graph.num_states, 3))
+    dense = np.einsum("sat,tf->saf", numpy_transitions(graph), np.asarray(features))
+    np.testing.assert_allclose(expected_successor(graph, features), dense, rtol=1e-6)
