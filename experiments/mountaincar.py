@@ -34,6 +34,7 @@ import tyro
 from cnap_jax.config import TrainConfig, preset
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds
+from cnap_jax.executor import ExecutorLoadError
 from cnap_jax.runs import eval_keys, train_keys
 from cnap_jax.train import PretrainedTransition, make_train, vmap_seeds
 
@@ -299,7 +300,11 @@ def run_measure(args: Measure) -> None:
             if args.max_tree_leaves is not None and tree_leaves(variant) > args.max_tree_leaves:
                 print(f"skipped {variant.key}: {tree_leaves(variant)} tree leaves > --max-tree-leaves {args.max_tree_leaves}", flush=True)
                 continue
-            row = measure(variant, Settings(args.seeds, args.eval_episodes, args.seed), pretrained, code)
+            try:
+                row = measure(variant, Settings(args.seeds, args.eval_episodes, args.seed), pretrained, code)
+            except ExecutorLoadError as error:
+                print(f"skipped {variant.key}: {error}", flush=True)
+                continue
             # Re-read the store: another process may have added rows meanwhile.
             rows = {**load_store(args.results_dir)[1], variant.key: row}
             store.write_text(json.dumps({"settings": settings, "rows": {k: dataclasses.asdict(v) for k, v in rows.items()}}, indent=1))
