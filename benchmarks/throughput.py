@@ -138,16 +138,19 @@ def cnap_jax_steps_per_second(args: Args) -> float:
     return args.updates * ppo.batch_size / (time.perf_counter() - start)
 
 
-def brax_steps_per_second(args: Args) -> float:
-    """Brax's PPO on the same settings; its `training/sps` excludes evaluation."""
+def restore_device_put_replicated() -> None:
+    """Gives jax back `device_put_replicated`, which brax 0.14.2's training calls and jax 0.10 removed."""
     if not hasattr(jax, "device_put_replicated"):
-        # brax 0.14.2 calls jax.device_put_replicated, which jax 0.10 removed; this is its
-        # documented behaviour (a leading device axis), enough for brax's pmap on one host.
+        # Its documented behaviour (a leading device axis), enough for brax's pmap on one host.
         def device_put_replicated(tree, devices):
             return jax.tree.map(lambda x: jax.device_put(jnp.stack([x] * len(devices))), tree)
 
         jax.device_put_replicated = device_put_replicated
 
+
+def brax_steps_per_second(args: Args) -> float:
+    """Brax's PPO on the same settings; its `training/sps` excludes evaluation."""
+    restore_device_put_replicated()
     from brax import envs as brax_envs
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo

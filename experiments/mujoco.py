@@ -164,28 +164,39 @@ def train_command(args: Args, env: str, agent: str) -> list[str] | None:
 
 def train(args: Args) -> None:
     """Trains every selected run that is not finished, `args.jobs` at a time."""
-    args.runs_dir.mkdir(parents=True, exist_ok=True)
-    pending = [(env, agent, command) for env, agent in selected_runs(args)
+    pending = [(run_name(env, agent), command) for env, agent in selected_runs(args)
                if (command := train_command(args, env, agent)) is not None]
+    run_commands(pending, args.runs_dir, args.jobs, args.time_limit)
+
+
+def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int = 1, time_limit: float | None = None) -> None:
+    """Runs each (name, command) line in its own process, `jobs` at a time, in order.
+
+    Each appends its output to `runs_dir/NAME.log` and, when it exits, a line with its wall
+    seconds and exit code to `NAME.segments.jsonl`. After `time_limit` seconds the running ones
+    are stopped and the rest are not started.
+    """
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    pending = list(pending)
     environment = dict(os.environ)
     # A resumed run compiles the same programs as the segment before it (minutes for a lanes
     # run), so they are kept on disk beside the run folders and read back instead.
-    environment.setdefault("JAX_COMPILATION_CACHE_DIR", str(args.runs_dir / COMPILATION_CACHE))
-    if args.jobs > 1:
+    environment.setdefault("JAX_COMPILATION_CACHE_DIR", str(runs_dir / COMPILATION_CACHE))
+    if jobs > 1:
         # Each process would otherwise reserve most of the GPU's memory for itself. Reserving
         # 0.9 / jobs up front left too little for 10 processes' CUDA contexts on an H100
         # (cuBLAS and cuSolver failed to start), so each takes what it uses, up to its share.
         environment["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
-        environment["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.8 / args.jobs:.3f}"
-    deadline = None if args.time_limit is None else time.monotonic() + args.time_limit
+        environment["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.8 / jobs:.3f}"
+    deadline = None if time_limit is None else time.monotonic() + time_limit
     running: list[tuple[str, subprocess.Popen, float]] = []
     while pending or running:
         out_of_time = deadline is not None and time.monotonic() > deadline
-        while pending and len(running) < args.jobs and not out_of_time:
-            env, agent, command = pending.pop(0)
-            log = (args.runs_dir / f"{run_name(env, agent)}.log").open("a")
-            print(f"start {run_name(env, agent)}: {' '.join(command)}", flush=True)
-            running.append((run_name(env, agent), subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=environment), time.monotonic()))
+        while pending and len(running) < jobs and not out_of_time:
+            name, command = pending.pop(0)
+            log = (runs_dir / f"{name}.log").open("a")
+            print(f"start {name}: {' '.join(command)}", flush=True)
+            running.append((name, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=environment), time.monotonic()))
         if out_of_time:
             pending.clear()
             for name, process, _ in running:
@@ -198,7 +209,7 @@ def train(args: Args) -> None:
             running.remove(entry)
             seconds = time.monotonic() - started
             print(f"{name}: exit {process.returncode} after {seconds:.0f} s", flush=True)
-            with (args.runs_dir / f"{name}.segments.jsonl").open("a") as segments:
+            with (runs_dir / f"{name}.segments.jsonl").open("a") as segments:
                 segments.write(json.dumps({"seconds": round(seconds, 1), "exit": process.returncode}) + "\n")
         time.sleep(1)
 
