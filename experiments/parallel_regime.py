@@ -73,7 +73,6 @@ BRAX_ALLOWANCE_SECONDS = 150.0
 """A first Brax run's start-up, compilation and evaluations, on top of its training at the known rate."""
 EXIT_NO_TIME = 75
 """Exit code of a Brax run that did not start because it would not end before `--not-after`."""
-COMPILATION_CACHE = "jax_cache"
 TRAIN_MODULE = [sys.executable, "-m", "cnap_jax.train"]
 
 
@@ -567,6 +566,9 @@ def draw(found: dict[tuple[str, str], Series], path: Path) -> None:
 
 
 def main(args: Args) -> None:
+    for field, given, known in (("envs", args.envs, ENVS), ("agents", args.agents, AGENTS)):
+        if set(given) - set(known):
+            raise SystemExit(f"error: --{field} {sorted(set(given) - set(known))} are not among {', '.join(known)}.")
     {"train": train, "report": report, "brax": train_brax}[args.command](args)
 
 
