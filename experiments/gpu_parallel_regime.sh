@@ -4,9 +4,9 @@
 # and experiments/runs/parallel too once an earlier call's data is unpacked there:
 #   OUT=$OUT bash experiments/gpu_parallel_regime.sh SECONDS ["TRAIN ARGS"]
 # It trains in experiments/runs/parallel_gpu, which a later call on the same warm machine finds with its
-# checkpoints and compilation cache and resumes. Finished units carried in experiments/runs/parallel are copied
-# there first (nothing on the machine is overwritten), so that a fresh machine does not train them again; an
-# unfinished run starts again from zero there (a 3-seed checkpoint, ~260 MB, cannot come back).
+# checkpoints and compilation cache and resumes. What experiments/runs/parallel carries and the machine lacks is
+# copied there first (nothing on the machine is overwritten), so that a fresh machine does not train finished units
+# again; an unfinished run starts again from zero there (a 3-seed checkpoint, ~260 MB, cannot come back).
 # Back in $OUT: gpu.txt (card, versions), train.log, and runs.tgz.* (the run folders without checkpoints,
 # parameters or cache; 15 MB parts, at most 6). Here: `mkdir -p experiments/runs/parallel &&
 # cat runs.tgz.* | tar xz -C experiments/runs/parallel`, then `python experiments/parallel_regime.py report`.
@@ -16,7 +16,15 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 seconds=$1
 runs=experiments/runs/parallel_gpu
 mkdir -p "$runs"
-[ -d experiments/runs/parallel ] && cp -rn experiments/runs/parallel/. "$runs/"
+# A run folder comes whole or not at all (a partial one here keeps its checkpoints); Brax seeds one by one.
+for entry in experiments/runs/parallel/*; do
+  [ -e "$entry" ] || continue
+  name=${entry##*/}
+  case $name in
+    *-brax) mkdir -p "$runs/$name" && cp -n "$entry"/seed_*.json "$runs/$name/" ;;
+    *) [ -e "$runs/$name" ] || cp -r "$entry" "$runs/" ;;
+  esac
+done
 { date -u; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
   python3 -c "import jax, brax, mujoco; print('jax', jax.__version__, jax.devices(), 'brax', brax.__version__, 'mujoco', mujoco.__version__)"; } > "$OUT/gpu.txt" 2>&1
 # shellcheck disable=SC2086  # ${2:-} is a list of arguments
