@@ -245,7 +245,7 @@ def train_brax(args: Args) -> None:
                                                           "num_timesteps": updates * batch, "num_evals": evals + 1,
                                                           "num_eval_envs": args.eval_episodes},
         "evals": points, "seconds": time.perf_counter() - started, "device": jax.devices()[0].device_kind,
-        "jax": jax.__version__, "brax": brax.__version__, "command": " ".join(sys.argv),
+        "jax": jax.__version__, "brax": brax.__version__, "command": " ".join([sys.executable, *sys.argv]),
         "code": load_script(EXPERIMENTS / "mountaincar.py").code_version(),
     }
     temporary = path.with_suffix(".tmp")
@@ -534,7 +534,7 @@ def report(args: Args) -> None:
 
 
 def draw(found: dict[tuple[str, str], Series], path: Path) -> None:
-    """A row per env: returns against env steps, and against training seconds per seed (compilation in the legend)."""
+    """A row per env: returns against env steps and against training seconds per seed (legend: the first process's compilation)."""
     from matplotlib.figure import Figure
 
     from cnap_jax.plotting import draw_curve
@@ -548,7 +548,8 @@ def draw(found: dict[tuple[str, str], Series], path: Path) -> None:
         for (run_env, agent), series in found.items():
             if run_env != env:
                 continue
-            compiled = np.nanmean(series.compile_seconds[:1] if agent != "brax" else series.compile_seconds)
+            # The first process's: later ones read their programs from the compilation cache.
+            compiled = series.compile_seconds[0] if series.compile_seconds else math.nan
             draw_curve(axes[row, 0], series.steps, series.returns, TITLES[agent], COLORS[agent])
             # Brax's seeds have their own clocks; a curve needs one, their mean.
             draw_curve(axes[row, 1], np.nanmean(series.seconds, axis=0), series.returns,
