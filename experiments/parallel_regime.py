@@ -512,8 +512,10 @@ def report(args: Args) -> None:
         f"{args.checkpoint_every} updates); Brax's are its `training/walltime` (evaluations excluded). Compilation is measured "
         "as the first chunk's time less the steady time of a chunk: ours from the process's first event to the end of its "
         "first chunk (init and chunk programs compiled or read from the cache, the train state built and, for a new run, "
-        "checkpointed), Brax's first training epoch less its median epoch. Intervals: 95% stratified bootstrap "
-        "(`cnap_jax.stats`, rliable) over seeds; P(X > PPO) is the probability that a seed of X beats a seed of our PPO.", "",
+        "checkpointed), Brax's first training epoch less its median epoch. Wall s: ours every process of the run (start-up, "
+        "compilation, training, checkpoints, evaluation), Brax each seed's `train` call (its evaluations included). "
+        "Intervals: 95% stratified bootstrap (`cnap_jax.stats`, rliable) over seeds; P(X > PPO) is the probability that a "
+        "seed of X beats a seed of our PPO.", "",
     ] + runs_table(found)
     readings = []
     for env in args.envs:
