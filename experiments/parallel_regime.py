@@ -245,7 +245,7 @@ def train_brax(args: Args) -> None:
                                                           "num_timesteps": updates * batch, "num_evals": evals + 1,
                                                           "num_eval_envs": args.eval_episodes},
         "evals": points, "seconds": time.perf_counter() - started, "device": jax.devices()[0].device_kind,
-        "jax": jax.__version__, "brax": brax.__version__, "command": " ".join(sys.argv),
+        "jax": jax.__version__, "brax": brax.__version__, "command": " ".join([sys.executable, *sys.argv]),
         "code": load_script(EXPERIMENTS / "mountaincar.py").code_version(),
     }
     temporary = path.with_suffix(".tmp")
@@ -512,8 +512,10 @@ def report(args: Args) -> None:
         f"{args.checkpoint_every} updates); Brax's are its `training/walltime` (evaluations excluded). Compilation is measured "
         "as the first chunk's time less the steady time of a chunk: ours from the process's first event to the end of its "
         "first chunk (init and chunk programs compiled or read from the cache, the train state built and, for a new run, "
-        "checkpointed), Brax's first training epoch less its median epoch. Intervals: 95% stratified bootstrap "
-        "(`cnap_jax.stats`, rliable) over seeds; P(X > PPO) is the probability that a seed of X beats a seed of our PPO.", "",
+        "checkpointed), Brax's first training epoch less its median epoch. Wall s: ours every process of the run (start-up, "
+        "compilation, training, checkpoints, evaluation), Brax each seed's `train` call (its evaluations included). "
+        "Intervals: 95% stratified bootstrap (`cnap_jax.stats`, rliable) over seeds; P(X > PPO) is the probability that a "
+        "seed of X beats a seed of our PPO.", "",
     ] + runs_table(found)
     readings = []
     for env in args.envs:
@@ -534,7 +536,7 @@ def report(args: Args) -> None:
 
 
 def draw(found: dict[tuple[str, str], Series], path: Path) -> None:
-    """A row per env: returns against env steps, and against training seconds per seed (compilation in the legend)."""
+    """A row per env: returns against env steps and against training seconds per seed (legend: the first process's compilation)."""
     from matplotlib.figure import Figure
 
     from cnap_jax.plotting import draw_curve
@@ -548,7 +550,8 @@ def draw(found: dict[tuple[str, str], Series], path: Path) -> None:
         for (run_env, agent), series in found.items():
             if run_env != env:
                 continue
-            compiled = np.nanmean(series.compile_seconds[:1] if agent != "brax" else series.compile_seconds)
+            # The first process's: later ones read their programs from the compilation cache.
+            compiled = series.compile_seconds[0] if series.compile_seconds else math.nan
             draw_curve(axes[row, 0], series.steps, series.returns, TITLES[agent], COLORS[agent])
             # Brax's seeds have their own clocks; a curve needs one, their mean.
             draw_curve(axes[row, 1], np.nanmean(series.seconds, axis=0), series.returns,
