@@ -19,7 +19,7 @@ import tyro
 
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
 from cnap_jax.parallel import initialize_distributed, make_mesh, parallel_functions
-from cnap_jax.train import make_train
+from cnap_jax.training.loop import make_train
 
 
 @dataclasses.dataclass(frozen=True)

@@ -27,7 +27,7 @@ import tyro
 
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
 from cnap_jax.envs import make_env
-from cnap_jax.train import make_train
+from cnap_jax.training.loop import make_train
 
 
 @dataclasses.dataclass(frozen=True)

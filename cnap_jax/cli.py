@@ -48,7 +48,7 @@ from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, m
 from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.run_logging import RunLogger, read_metrics
 from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
-from cnap_jax.train import TrainState, Trainer, vmap_seeds
+from cnap_jax.training.loop import TrainState, Trainer, vmap_seeds
 
 DEFAULT_KEEP_CHECKPOINTS = 3
 

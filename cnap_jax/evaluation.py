@@ -14,7 +14,7 @@ from cnap_jax.discretization import bins_to_actions
 from cnap_jax.envs import VectorEnv
 from cnap_jax.networks import Agent, Params
 from cnap_jax.normalization import RunningMeanStd
-from cnap_jax.train import normalize_observations, vmap_seeds
+from cnap_jax.training.loop import normalize_observations, vmap_seeds
 
 
 def act(

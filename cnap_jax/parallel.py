@@ -26,7 +26,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cnap_jax.config import ConfigError
-from cnap_jax.train import Metrics, Trainer, TrainState, vmap_seeds
+from cnap_jax.training.loop import Metrics, Trainer, TrainState, vmap_seeds
 
 DEVICE_AXIS = "devices"
 MODES = ("data", "seeds")

@@ -398,5 +398,10 @@ def main(config: PretrainConfig) -> dict:
     return manifest
 
 
-if __name__ == "__main__":
+def command() -> None:
+    """The `cnap-pretrain` command: `main` with the settings of the command line."""
     main(tyro.cli(PretrainConfig))
+
+
+if __name__ == "__main__":
+    command()

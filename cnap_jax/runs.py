@@ -22,7 +22,7 @@ from cnap_jax.checkpointing import restore_latest
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import act, record_episode
-from cnap_jax.train import TrainState, Trainer, make_train
+from cnap_jax.training.loop import TrainState, Trainer, make_train
 
 
 def _seed_keys(config: TrainConfig, stream: int) -> jax.Array:

@@ -36,7 +36,7 @@ from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds
 from cnap_jax.executor import ExecutorLoadError
 from cnap_jax.runs import eval_keys, train_keys
-from cnap_jax.train import PretrainedTransition, make_train, vmap_seeds
+from cnap_jax.training.loop import PretrainedTransition, make_train, vmap_seeds
 
 RESULTS = Path(__file__).parent / "results"
 

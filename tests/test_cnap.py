@@ -16,7 +16,7 @@ from cnap_jax.cnap import CNAPAgent, CNAPNetwork, SharedInputDense, TreeSpec, ex
 from cnap_jax.config import SAMPLERS, AgentConfig, ConfigError, PPOConfig, TrainConfig
 from cnap_jax.executor import Processor, init_executor, processor_params_of
 from cnap_jax.runs import train_keys
-from cnap_jax.train import make_train, train_iteration
+from cnap_jax.training.loop import make_train, train_iteration
 
 PROCESSOR = processor_params_of(init_executor(jax.random.PRNGKey(0), 50))
 

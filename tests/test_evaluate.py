@@ -14,7 +14,7 @@ from cnap_jax.discretization import bins_to_actions
 from cnap_jax.config import AgentConfig, TrainConfig
 from cnap_jax.evaluation import act, format_summaries
 from cnap_jax.runs import load_policy
-from cnap_jax.train import normalize_observations
+from cnap_jax.training.loop import normalize_observations
 from tiny_runs import TINY_ARGS, reference_run, xla_cache_env
 
 

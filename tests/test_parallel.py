@@ -19,7 +19,7 @@ SCRIPT = textwrap.dedent(
     from cnap_jax.cli import TrainArgs, config_from_args, main
     from cnap_jax.parallel import make_mesh, parallel_functions
     from cnap_jax.runs import train_keys
-    from cnap_jax.train import make_train
+    from cnap_jax.training.loop import make_train
 
     flags = dict(env="mountaincar", seeds=4, total_steps=3 * 8 * 8, num_envs=8, unroll_length=8, epochs=2,
                  minibatches=4, episode_length=6, bins=5, eval_episodes=2)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
-from cnap_jax.train import make_train
+from cnap_jax.training.loop import make_train
 
 PPO = TrainConfig(
     env="mountaincar", episode_length=20, num_seeds=2,

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from tensorboardX.proto import event_pb2
 
-from cnap_jax import train
+from cnap_jax.training import loop
 from cnap_jax.checkpointing import CheckpointSettings
 from cnap_jax.cli import train_run
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig, preset
@@ -82,7 +82,7 @@ def test_wandb_is_optional(tmp_path, monkeypatch):
 def test_cnap_metrics_reach_tensorboard_and_csv(tmp_path, monkeypatch):
     # An untrained executor stands in for the shipped one: the metrics, not the planning, are tested.
     untrained = (processor_params_of(init_executor(jax.random.PRNGKey(0), 8)), {"hidden": 8})
-    monkeypatch.setattr(train, "load_executor", lambda name: untrained)
+    monkeypatch.setattr(loop, "load_executor", lambda name: untrained)
     config = TrainConfig(
         env="mountaincar",
         episode_length=6,
@@ -90,7 +90,7 @@ def test_cnap_metrics_reach_tensorboard_and_csv(tmp_path, monkeypatch):
         ppo=PPOConfig(total_steps=2 * 2 * 8, num_envs=2, unroll_length=8, num_epochs=1, num_minibatches=2),
         eval_episodes=2,
     )
-    train_run(train.make_train(config), tmp_path / "run", CheckpointSettings(every=1, keep=1))
+    train_run(loop.make_train(config), tmp_path / "run", CheckpointSettings(every=1, keep=1))
     cnap_keys = {"loss/transition_pos", "loss/transition_neg", "train/sampler_distinct_fraction", "train/tree_child_distance"}
     assert cnap_keys <= set(read_metrics(tmp_path / "run"))
     scalars = read_scalars(tmp_path / "run" / "tensorboard" / "seed_0")
