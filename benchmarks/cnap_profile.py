@@ -29,7 +29,7 @@ import numpy as np
 import tyro
 from throughput import benchmark_config
 
-from cnap_jax.cnap import CNAPNetwork, execute_tree
+from cnap_jax.agents.cnap import CNAPNetwork, execute_tree
 from cnap_jax.training.loop import Batch, OptimizationState, make_train, minibatch_step
 
 # Instructions that move no data or only name a buffer: they launch nothing.

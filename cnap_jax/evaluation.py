@@ -8,11 +8,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cnap_jax import distributions
+from cnap_jax.agents import distributions
 from cnap_jax.config import TrainConfig
-from cnap_jax.discretization import bins_to_actions
+from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.envs import VectorEnv
-from cnap_jax.networks import Agent, Params
+from cnap_jax.agents.networks import Agent, Params
 from cnap_jax.normalization import RunningMeanStd
 from cnap_jax.training.loop import normalize_observations, vmap_seeds
 

@@ -12,11 +12,11 @@ from __future__ import annotations
 import jax
 import optax
 
-from cnap_jax.cnap import CNAPAgent
+from cnap_jax.agents.cnap import CNAPAgent
 from cnap_jax.config import TrainConfig
-from cnap_jax.discretization import bins_to_actions
+from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.envs import VectorEnv
-from cnap_jax.networks import Params
+from cnap_jax.agents.networks import Params
 from cnap_jax.normalization import RunningMeanStd
 
 

@@ -2,7 +2,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cnap_jax.discretization import bins_to_actions
+from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.normalization import RewardScaler, RunningMeanStd
 
 

@@ -9,8 +9,9 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from cnap_jax import distributions, evaluate
-from cnap_jax.discretization import bins_to_actions
+from cnap_jax import evaluate
+from cnap_jax.agents import distributions
+from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.config import AgentConfig, TrainConfig
 from cnap_jax.evaluation import act, format_summaries
 from cnap_jax.runs import load_policy

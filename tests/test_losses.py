@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cnap_jax import distributions
+from cnap_jax.agents import distributions
 from cnap_jax.losses import compute_gae, ppo_loss
 
 

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cnap_jax.networks import PolicyValueHeads, flax_orthogonal, orthogonal
+from cnap_jax.agents.networks import PolicyValueHeads, flax_orthogonal, orthogonal
 
 
 def test_vmapped_orthogonal_init_equals_flax_one_seed_at_a_time():

@@ -33,9 +33,9 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from cnap_jax import samplers
+from cnap_jax.agents import samplers
 from cnap_jax.executor import leaf_step, tree_step
-from cnap_jax.networks import AgentOutput, Encoder, Params, PolicyValueHeads
+from cnap_jax.agents.networks import AgentOutput, Encoder, Params, PolicyValueHeads
 
 
 @dataclasses.dataclass(frozen=True)

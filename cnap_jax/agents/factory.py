@@ -1,0 +1,64 @@
+"""`make_agent(config, action_dim)`: the agent that a training configuration names."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, TreeSpec
+from cnap_jax.agents.networks import Agent, BaselineAgent
+from cnap_jax.config import EXECUTORS, ConfigError, TrainConfig
+from cnap_jax.executor import load_executor
+
+
+def make_agent(config: TrainConfig, action_dim: int) -> Agent:
+    """The agent named by `config.agent.kind`; CNAP loads its pre-trained executor here.
+
+    The baseline with CNAP's pre-trained encoder and TransE loss but no executor (the authors'
+    PPO baseline, `include_transe=True`) is the CNAP agent with `agent.planning` 'none': the
+    same pre-training and auxiliary loss, and heads on z alone.
+    """
+    agent = config.agent
+    if agent.kind == "ppo":
+        return BaselineAgent(
+            action_dim=action_dim,
+            num_bins=agent.num_bins,
+            hidden_size=agent.hidden_size,
+            embedding_size=agent.embedding_size,
+            policy_init=agent.policy_head_init,
+        )
+    width = agent.tree_width(action_dim)
+    if agent.samplers == ("expand_all",) and width > agent.expand_all_limit:
+        raise ConfigError(
+            f"agent.sampler expand_all would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
+            f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose a sampler or raise the limit."
+        )
+    if agent.executor in EXECUTORS:
+        processor_params, manifest = load_executor(agent.executor)
+    else:
+        executor_dir = Path(agent.executor).absolute()
+        processor_params, manifest = load_executor(executor_dir.name, executor_dir.parent)
+    tree = TreeSpec(
+        action_dim=action_dim,
+        num_bins=agent.num_bins,
+        num_neighbours=width,
+        depth=agent.gnn_steps,
+        samplers=agent.samplers,
+        gumbel_temperature=agent.gumbel_temperature,
+        gamma=config.ppo.gamma,
+    )
+    network = CNAPNetwork(
+        tree=tree,
+        hidden_size=agent.hidden_size,
+        embedding_size=agent.embedding_size,
+        transition_hidden_size=agent.transition_hidden_size,
+        executor_hidden_size=manifest["hidden"],
+        policy_init=agent.policy_head_init,
+        planning=agent.planning,
+    )
+    return CNAPAgent(
+        network=network,
+        processor_params=processor_params,
+        transition_coef=agent.transition_coef,
+        transition_hinge=agent.transition_hinge,
+        transition_sigma=agent.transition_sigma,
+    )
