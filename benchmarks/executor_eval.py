@@ -23,8 +23,8 @@ from pathlib import Path
 import jax
 import tyro
 
-from cnap_jax.executor import SHIPPED_EXECUTORS, restore_executor
-from cnap_jax.mdp_graphs import BINARY_NUM_ACTIONS, GRAPH_TYPES
+from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, restore_executor
+from cnap_jax.gnn_executor.graphs import BINARY_NUM_ACTIONS, GRAPH_TYPES
 from cnap_jax.pretrain import evaluate, sample_graphs, summarize
 
 SIZES = ((20, 5), (50, 10), (100, 20))

@@ -29,7 +29,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
-from cnap_jax.executor import params_sha256
+from cnap_jax.gnn_executor.processor import params_sha256
 
 CHECKPOINT_DIR = "checkpoints"
 SET_ASIDE_DIR = "rejected_checkpoints"

@@ -2,7 +2,7 @@
 
 ``python -m cnap_jax.pretrain --graph erdos_renyi`` (or ``--graph binary``, or
 ``--graph cartpole_tree``: the authors' one fixed cartpole graph, ``mdp_graphs.cartpole_tree_mdp``)
-trains an :class:`~cnap_jax.executor.Executor` teacher-forced per value-iteration
+trains an :class:`~cnap_jax.gnn_executor.processor.Executor` teacher-forced per value-iteration
 step: every update draws fresh random MDPs (with 2 to 8 actions for Erdős–Rényi),
 computes their exact value-iteration trajectories ``v_0 .. v_T``, and draws steps
 ``t`` whose input is ``v_t`` and whose target is ``v_{t+1}``. The loss is the MSE,
@@ -45,9 +45,9 @@ import tqdm
 import tyro
 
 from cnap_jax.config import ConfigError
-from cnap_jax.executor import Executor, default_executor_root, init_executor, save_executor
-from cnap_jax.mdp_graphs import MDPGraph, cartpole_tree_mdp, cartpole_tree_tables, generate_mdp
-from cnap_jax.value_iteration import bellman_backup, greedy_policy, value_iteration
+from cnap_jax.gnn_executor.processor import Executor, default_executor_root, init_executor, save_executor
+from cnap_jax.gnn_executor.graphs import MDPGraph, cartpole_tree_mdp, cartpole_tree_tables, generate_mdp
+from cnap_jax.gnn_executor.value_iteration import bellman_backup, greedy_policy, value_iteration
 
 # Float32 matrix products on accelerators too, whose default TF32 rounding (about
 # 1e-3) is coarser than the value errors that decide the policy accuracy. CPUs

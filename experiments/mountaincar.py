@@ -34,7 +34,7 @@ import tyro
 from cnap_jax.config import TrainConfig, preset
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds
-from cnap_jax.executor import ExecutorLoadError
+from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.runs import eval_keys, train_keys
 from cnap_jax.training.loop import PretrainedTransition, make_train, vmap_seeds
 

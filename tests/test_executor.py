@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cnap_jax.executor import (
+from cnap_jax.gnn_executor.processor import (
     SHIPPED_EXECUTORS,
     Executor,
     ExecutorLoadError,
@@ -19,7 +19,7 @@ from cnap_jax.executor import (
     save_executor,
     tree_step,
 )
-from cnap_jax.mdp_graphs import dense_transitions, generate_mdp, graph_from_dense
+from cnap_jax.gnn_executor.graphs import dense_transitions, generate_mdp, graph_from_dense
 
 HIDDEN = 8
 

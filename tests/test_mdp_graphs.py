@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cnap_jax.mdp_graphs import (
+from cnap_jax.gnn_executor.graphs import (
     DENSE_MAX_STATES,
     GRAPH_TYPES,
     CartpoleTree,
@@ -16,7 +16,7 @@ from cnap_jax.mdp_graphs import (
     graph_from_dense,
     max_edges,
 )
-from cnap_jax.value_iteration import bellman_backup, greedy_policy, value_iteration
+from cnap_jax.gnn_executor.value_iteration import bellman_backup, greedy_policy, value_iteration
 
 # Jitted, as eager execution compiles every op on its own.
 generate = jax.jit(generate_mdp, static_argnums=(1, 2, 3))

@@ -14,7 +14,7 @@ from cnap_jax.training import loop
 from cnap_jax.checkpointing import CheckpointSettings
 from cnap_jax.cli import train_run
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig, preset
-from cnap_jax.executor import init_executor, processor_params_of
+from cnap_jax.gnn_executor.processor import init_executor, processor_params_of
 from cnap_jax.run_logging import RunLogger, read_metrics
 from tiny_runs import NUM_UPDATES, reference_run
 

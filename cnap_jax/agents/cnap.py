@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 
 from cnap_jax.agents import samplers
-from cnap_jax.executor import leaf_step, tree_step
+from cnap_jax.gnn_executor.processor import leaf_step, tree_step
 from cnap_jax.agents.networks import AgentOutput, Encoder, Params, PolicyValueHeads
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, TreeSpec
 from cnap_jax.agents.networks import Agent, BaselineAgent
 from cnap_jax.config import EXECUTORS, ConfigError, TrainConfig
-from cnap_jax.executor import load_executor
+from cnap_jax.gnn_executor.processor import load_executor
 
 
 def make_agent(config: TrainConfig, action_dim: int) -> Agent:

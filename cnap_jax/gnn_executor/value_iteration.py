@@ -1,4 +1,4 @@
-"""Exact value iteration on :class:`~cnap_jax.mdp_graphs.MDPGraph` MDPs, in JAX.
+"""Exact value iteration on :class:`~cnap_jax.gnn_executor.graphs.MDPGraph` MDPs, in JAX.
 
 The Bellman optimality backup
 ``v_{t+1}(s) = max_a r(s, a) + gamma * sum_s' p(s' | s, a) v_t(s')``
@@ -14,7 +14,7 @@ import chex
 import jax
 import jax.numpy as jnp
 
-from cnap_jax.mdp_graphs import MDPGraph, expected_successor
+from cnap_jax.gnn_executor.graphs import MDPGraph, expected_successor
 
 
 def q_values(graph: MDPGraph, values: jax.Array) -> jax.Array:

@@ -70,7 +70,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from cnap_jax.mdp_graphs import MDPGraph, expected_successor, graph_from_dense
+from cnap_jax.gnn_executor.graphs import MDPGraph, expected_successor, graph_from_dense
 
 SHIPPED_EXECUTORS = ("erdos_renyi", "binary")
 MANIFEST_FILE = "manifest.json"
