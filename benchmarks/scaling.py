@@ -1,7 +1,7 @@
 """Data-parallel scaling: training env-steps per second on 1, 2, 4, ... devices of one host.
 
 Each device count n trains `envs_per_device * n` environments with the environments sharded
-over the first n devices (`cnap_jax.parallel`, `data` mode), so that the per-device work
+over the first n devices (`cnap_jax.training.parallel`, `data` mode), so that the per-device work
 stays fixed; one JSON line per n gives env-steps/s, the speed-up over one device and the
 peak memory of each device used. Compilation is excluded.
 
@@ -18,7 +18,7 @@ import jax
 import tyro
 
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
-from cnap_jax.parallel import initialize_distributed, make_mesh, parallel_functions
+from cnap_jax.training.parallel import initialize_distributed, make_mesh, parallel_functions
 from cnap_jax.training.loop import make_train
 
 

@@ -1,7 +1,7 @@
 """`python -m cnap_jax.train`: train with a preset, checkpoint, evaluate, and write a run folder.
 
 A run folder holds `config.json`, `checkpoints/` (the last few train states, see
-`cnap_jax.checkpointing`), `metrics.csv` and `tensorboard/` (see `cnap_jax.run_logging`),
+`cnap_jax.training.checkpoints`), `metrics.csv` and `tensorboard/` (see `cnap_jax.training.metrics_log`),
 and at the end `eval.json`, `learning_curve.png` and `params/` (final parameters and
 observation statistics). `--resume RUN_DIR` continues a run from its newest good checkpoint.
 
@@ -31,7 +31,7 @@ import orbax.checkpoint as ocp
 import tqdm
 import tyro
 
-from cnap_jax.checkpointing import (
+from cnap_jax.training.checkpoints import (
     CHECKPOINT_DIR,
     Checkpoint,
     CheckpointError,
@@ -44,9 +44,9 @@ from cnap_jax.checkpointing import (
 from cnap_jax.config import ConfigError, TrainConfig, preset, validate
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds, format_summaries, summarize
-from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
+from cnap_jax.training.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
-from cnap_jax.run_logging import RunLogger, read_metrics
+from cnap_jax.training.metrics_log import RunLogger, read_metrics
 from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
 from cnap_jax.training.loop import TrainState, Trainer, vmap_seeds
 
@@ -298,7 +298,7 @@ def train_run(
       resume: the checkpoint to continue from (of this run folder and configuration).
       wandb_project: also log to this Weights & Biases project.
       devices: devices to train on (0: all).
-      parallel: 'data' or 'seeds', see `cnap_jax.parallel`.
+      parallel: 'data' or 'seeds', see `cnap_jax.training.parallel`.
 
     Returns:
       The final train states of all seeds `[S, ...]`, and the evaluation returns `[S, E]` of

@@ -19,7 +19,7 @@ from pathlib import Path  # noqa: E402
 
 import tyro  # noqa: E402
 
-from cnap_jax.checkpointing import CheckpointError  # noqa: E402
+from cnap_jax.training.checkpoints import CheckpointError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
 from cnap_jax.evaluation import evaluate_seeds, format_summaries  # noqa: E402
 from cnap_jax.runs import eval_keys, load_run, record_seed_episode  # noqa: E402

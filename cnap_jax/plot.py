@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from cnap_jax.checkpointing import config_from_json
+from cnap_jax.training.checkpoints import config_from_json
 from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
-from cnap_jax.run_logging import read_metrics
+from cnap_jax.training.metrics_log import read_metrics
 
 
 @dataclasses.dataclass(frozen=True)

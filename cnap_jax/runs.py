@@ -18,7 +18,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 
-from cnap_jax.checkpointing import restore_latest
+from cnap_jax.training.checkpoints import restore_latest
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import act, record_episode

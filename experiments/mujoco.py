@@ -256,8 +256,8 @@ def card_of_run(run_dir: Path, evaluation: dict) -> str:
 
 def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     """The curves of one run folder by agent (each sampler of a lanes run); {} before its first logged update."""
-    from cnap_jax.checkpointing import config_from_json
-    from cnap_jax.run_logging import read_metrics
+    from cnap_jax.training.checkpoints import config_from_json
+    from cnap_jax.training.metrics_log import read_metrics
 
     run_dir = args.runs_dir / run_name(env, agent)
     if not (run_dir / "metrics.csv").exists():

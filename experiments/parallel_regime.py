@@ -44,7 +44,7 @@ import tyro
 
 from cnap_jax.cli import PROCESSES_FILE, chunk_size
 from cnap_jax.config import preset
-from cnap_jax.run_logging import TENSORBOARD_DIR, read_metrics
+from cnap_jax.training.metrics_log import TENSORBOARD_DIR, read_metrics
 
 EXPERIMENTS = Path(__file__).resolve().parent
 RESULTS = EXPERIMENTS / "results"
@@ -350,7 +350,7 @@ def provenance_of(runs_dir: Path, name: str) -> tuple[str, list[str]]:
 
 def our_series(args: Args, env: str, agent: str) -> Series | None:
     """An agent's run folder as a Series; None before its first logged update."""
-    from cnap_jax.checkpointing import config_from_json
+    from cnap_jax.training.checkpoints import config_from_json
 
     run_dir = args.runs_dir / MUJOCO.run_name(env, agent)
     if not (run_dir / "metrics.csv").exists():

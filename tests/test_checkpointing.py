@@ -13,7 +13,7 @@ import optax
 import pytest
 import tyro
 
-from cnap_jax.checkpointing import (
+from cnap_jax.training.checkpoints import (
     CheckpointError,
     CheckpointSettings,
     config_from_json,

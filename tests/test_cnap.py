@@ -11,7 +11,7 @@ import optax
 import pytest
 
 from cnap_jax.agents import samplers
-from cnap_jax.checkpointing import config_from_json, config_to_json
+from cnap_jax.training.checkpoints import config_from_json, config_to_json
 from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, SharedInputDense, TreeSpec, execute_tree
 from cnap_jax.config import SAMPLERS, AgentConfig, ConfigError, PPOConfig, TrainConfig
 from cnap_jax.gnn_executor.processor import Processor, init_executor, processor_params_of

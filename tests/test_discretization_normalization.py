@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from cnap_jax.agents.discretization import bins_to_actions
-from cnap_jax.normalization import RewardScaler, RunningMeanStd
+from cnap_jax.training.normalization import RewardScaler, RunningMeanStd
 
 
 def test_bins_are_linspace_per_dimension():

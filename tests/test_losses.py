@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from cnap_jax.agents import distributions
-from cnap_jax.losses import compute_gae, ppo_loss
+from cnap_jax.training.losses import compute_gae, ppo_loss
 
 
 def test_gae_hand_computed_with_truncation_and_termination():

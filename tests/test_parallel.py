@@ -17,7 +17,7 @@ SCRIPT = textwrap.dedent(
     import numpy as np
     import orbax.checkpoint as ocp
     from cnap_jax.cli import TrainArgs, config_from_args, main
-    from cnap_jax.parallel import make_mesh, parallel_functions
+    from cnap_jax.training.parallel import make_mesh, parallel_functions
     from cnap_jax.runs import train_keys
     from cnap_jax.training.loop import make_train
 

@@ -16,7 +16,7 @@ import pytest
 import tensorboardX
 
 from cnap_jax import stats
-from cnap_jax.checkpointing import config_to_json
+from cnap_jax.training.checkpoints import config_to_json
 from cnap_jax.config import preset
 from tiny_runs import xla_cache_env
 

@@ -27,10 +27,10 @@ from cnap_jax.agents.factory import make_agent
 from cnap_jax.config import ConfigError, NormalizationConfig, TrainConfig, seed_lanes, validate
 from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.envs import EnvState, VectorEnv, make_env
-from cnap_jax.losses import compute_gae, ppo_loss
+from cnap_jax.training.losses import compute_gae, ppo_loss
 from cnap_jax.agents.networks import Agent, Params
-from cnap_jax.normalization import RewardScaler, RunningMeanStd
-from cnap_jax.transition_pretraining import pretrain_transition
+from cnap_jax.training.normalization import RewardScaler, RunningMeanStd
+from cnap_jax.training.transition_warmup import pretrain_transition
 
 Metrics = dict[str, jax.Array]
 

@@ -17,7 +17,7 @@ from cnap_jax.config import TrainConfig
 from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.envs import VectorEnv
 from cnap_jax.agents.networks import Params
-from cnap_jax.normalization import RunningMeanStd
+from cnap_jax.training.normalization import RunningMeanStd
 
 
 def collect_random_transitions(key: jax.Array, env: VectorEnv, num_bins: int) -> tuple[jax.Array, jax.Array, jax.Array]:
