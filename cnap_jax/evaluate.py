@@ -8,7 +8,7 @@ first seed and writes it as an MP4 or as a strip of 8 frames.
 
 from __future__ import annotations
 
-from cnap_jax import rendering
+from cnap_jax.runs import rendering
 
 # Before anything imports mujoco, which reads MUJOCO_GL once.
 rendering.select_gl_backend()
@@ -21,8 +21,8 @@ import tyro  # noqa: E402
 
 from cnap_jax.training.checkpoints import CheckpointError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
-from cnap_jax.evaluation import evaluate_seeds, format_summaries  # noqa: E402
-from cnap_jax.runs import eval_keys, load_run, record_seed_episode  # noqa: E402
+from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402
+from cnap_jax.runs.run_folder import eval_keys, load_run, record_seed_episode  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)

@@ -369,7 +369,7 @@ def draw_figures(curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]], r
     """`figure4.png` / `figure5.png` in `results_dir`: a row of sampler panels per env with curves ((env, agent) -> steps `[U]`, returns `[S, U]`)."""
     from matplotlib.figure import Figure
 
-    from cnap_jax.plotting import draw_curve
+    from cnap_jax.runs.curves import draw_curve
 
     for figure_number, figure_envs in FIGURES.items():
         # A row per env with curves, so that a report of one env draws no empty panels.
@@ -400,12 +400,12 @@ def draw_figures(curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]], r
 
 def frames(args: Args) -> None:
     """One PNG per env: 8 frames of one greedy evaluation episode of PPO (top) and CNAP Manual-Gaussian (bottom)."""
-    from cnap_jax import rendering
+    from cnap_jax.runs import rendering
 
     rendering.select_gl_backend()  # Before mujoco is imported.
     from matplotlib.figure import Figure
 
-    from cnap_jax.runs import load_run, record_seed_episode
+    from cnap_jax.runs.run_folder import load_run, record_seed_episode
 
     args.results_dir.mkdir(parents=True, exist_ok=True)
     for env in (env for figure in args.figures for env in FIGURES[figure] if not args.envs or env in args.envs):

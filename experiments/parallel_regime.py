@@ -539,7 +539,7 @@ def draw(found: dict[tuple[str, str], Series], path: Path) -> None:
     """A row per env: returns against env steps and against training seconds per seed (legend: the first process's compilation)."""
     from matplotlib.figure import Figure
 
-    from cnap_jax.plotting import draw_curve
+    from cnap_jax.runs.curves import draw_curve
 
     envs = list(dict.fromkeys(env for env, _ in found))
     if not envs:

@@ -13,8 +13,8 @@ from cnap_jax import evaluate
 from cnap_jax.agents import distributions
 from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.config import AgentConfig, TrainConfig
-from cnap_jax.evaluation import act, format_summaries
-from cnap_jax.runs import load_policy
+from cnap_jax.runs.episodes import act, format_summaries
+from cnap_jax.runs.run_folder import load_policy
 from cnap_jax.training.loop import normalize_observations
 from tiny_runs import TINY_ARGS, reference_run, xla_cache_env
 
@@ -102,7 +102,7 @@ def test_evaluate_cli_on_a_folder_without_checkpoints(tmp_path, capsys):
 
 RENDER_SCRIPT = """
 import sys
-from cnap_jax import rendering
+from cnap_jax.runs import rendering
 backend = rendering.select_gl_backend()
 import numpy as np
 env_name, root_x = sys.argv[1], float(sys.argv[2])

@@ -18,7 +18,7 @@ SCRIPT = textwrap.dedent(
     import orbax.checkpoint as ocp
     from cnap_jax.cli import TrainArgs, config_from_args, main
     from cnap_jax.training.parallel import make_mesh, parallel_functions
-    from cnap_jax.runs import train_keys
+    from cnap_jax.runs.run_folder import train_keys
     from cnap_jax.training.loop import make_train
 
     flags = dict(env="mountaincar", seeds=4, total_steps=3 * 8 * 8, num_envs=8, unroll_length=8, epochs=2,

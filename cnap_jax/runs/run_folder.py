@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from cnap_jax.training.checkpoints import restore_latest
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
-from cnap_jax.evaluation import act, record_episode
+from cnap_jax.runs.episodes import act, record_episode
 from cnap_jax.training.loop import TrainState, Trainer, make_train
 
 
