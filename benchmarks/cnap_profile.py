@@ -30,7 +30,8 @@ import tyro
 from throughput import benchmark_config
 
 from cnap_jax.agents.cnap import CNAPNetwork, execute_tree
-from cnap_jax.training.loop import Batch, OptimizationState, make_train, minibatch_step
+from cnap_jax.training.loop import make_train, minibatch_step
+from cnap_jax.training.records import Batch, OptimizationState
 
 # Instructions that move no data or only name a buffer: they launch nothing.
 FREE_OPCODES = {"parameter", "constant", "tuple", "get-tuple-element", "bitcast", "after-all", "partition-id"}

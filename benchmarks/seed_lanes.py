@@ -24,7 +24,8 @@ import tyro
 
 from throughput import benchmark_config
 
-from cnap_jax.training.loop import make_train, vmap_seeds
+from cnap_jax.training.loop import make_train
+from cnap_jax.training.seeds import vmap_seeds
 
 
 @dataclasses.dataclass(frozen=True)

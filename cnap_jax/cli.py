@@ -48,7 +48,9 @@ from cnap_jax.training.parallel import Layout, check_divisible, initialize_distr
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.training.metrics_log import RunLogger, read_metrics
 from cnap_jax.runs.run_folder import abstract_train_state, eval_keys, train_keys, trainer_for
-from cnap_jax.training.loop import TrainState, Trainer, vmap_seeds
+from cnap_jax.training.loop import Trainer
+from cnap_jax.training.records import TrainState
+from cnap_jax.training.seeds import vmap_seeds
 
 DEFAULT_KEEP_CHECKPOINTS = 3
 

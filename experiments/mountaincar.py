@@ -36,7 +36,9 @@ from cnap_jax.envs import make_env
 from cnap_jax.runs.episodes import evaluate_seeds
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.runs.run_folder import eval_keys, train_keys
-from cnap_jax.training.loop import PretrainedTransition, make_train, vmap_seeds
+from cnap_jax.training.loop import make_train
+from cnap_jax.training.seeds import vmap_seeds
+from cnap_jax.training.transition_warmup import PretrainedTransition
 
 RESULTS = Path(__file__).parent / "results"
 

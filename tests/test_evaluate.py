@@ -15,7 +15,7 @@ from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.config import AgentConfig, TrainConfig
 from cnap_jax.runs.episodes import act, format_summaries
 from cnap_jax.runs.run_folder import load_policy
-from cnap_jax.training.loop import normalize_observations
+from cnap_jax.training.normalization import normalize_observations
 from tiny_runs import TINY_ARGS, reference_run, xla_cache_env
 
 

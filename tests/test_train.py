@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from cnap_jax.config import MUJOCO_ENVS, AgentConfig, PPOConfig, TrainConfig, preset
-from cnap_jax.training.loop import bootstrap_values, make_batch, make_train, rollout_step, train_iteration, vmap_seeds
+from cnap_jax.training.loop import bootstrap_values, make_batch, make_train, rollout_step, train_iteration
+from cnap_jax.training.seeds import vmap_seeds
 
 
 def tiny_config(env: str = "mountaincar", **ppo_changes) -> TrainConfig:

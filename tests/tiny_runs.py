@@ -14,7 +14,8 @@ from cnap_jax.training.checkpoints import config_to_json, restore_latest
 from cnap_jax.cli import TrainArgs, prepare_new_run, train_run
 from cnap_jax.config import TrainConfig
 from cnap_jax.runs.run_folder import abstract_train_state
-from cnap_jax.training.loop import Trainer, TrainState
+from cnap_jax.training.loop import Trainer
+from cnap_jax.training.records import TrainState
 
 NUM_UPDATES = 30
 # 2 seeds x 30 updates of 2 envs x 16 steps, episodes of 10 steps, a checkpoint every 2 updates.

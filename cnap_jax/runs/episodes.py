@@ -13,8 +13,8 @@ from cnap_jax.config import TrainConfig
 from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.envs import VectorEnv
 from cnap_jax.agents.networks import Agent, Params
-from cnap_jax.training.normalization import RunningMeanStd
-from cnap_jax.training.loop import normalize_observations, vmap_seeds
+from cnap_jax.training.normalization import RunningMeanStd, normalize_observations
+from cnap_jax.training.seeds import vmap_seeds
 
 
 def act(

@@ -22,7 +22,8 @@ from cnap_jax.training.checkpoints import restore_latest
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.runs.episodes import act, record_episode
-from cnap_jax.training.loop import TrainState, Trainer, make_train
+from cnap_jax.training.loop import Trainer, make_train
+from cnap_jax.training.records import TrainState
 
 
 def _seed_keys(config: TrainConfig, stream: int) -> jax.Array:

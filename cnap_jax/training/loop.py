@@ -15,120 +15,23 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, Callable
+from typing import Any
 
-import flax.struct
 import jax
 import jax.numpy as jnp
 import optax
 
 from cnap_jax.agents import distributions
-from cnap_jax.agents.factory import make_agent
-from cnap_jax.config import ConfigError, NormalizationConfig, TrainConfig, seed_lanes, validate
 from cnap_jax.agents.discretization import bins_to_actions
-from cnap_jax.envs import EnvState, VectorEnv, make_env
-from cnap_jax.training.losses import compute_gae, ppo_loss
+from cnap_jax.agents.factory import make_agent
 from cnap_jax.agents.networks import Agent, Params
-from cnap_jax.training.normalization import RewardScaler, RunningMeanStd
-from cnap_jax.training.transition_warmup import pretrain_transition
-
-Metrics = dict[str, jax.Array]
-
-
-def vmap_seeds(fn: Callable) -> Callable:
-    """`jax.vmap(fn)` over the leading seed axis of every argument, for any number of seeds.
-
-    One seed is run unbatched and given its seed axis afterwards: XLA compiles MJX physics
-    under a batch axis of size 1 into a program 2.6x slower on CPU (14% on an H200) than the
-    same physics unbatched, while two or more seeds cost no more than as many envs.
-    """
-    batched = jax.vmap(fn)
-
-    def over_seeds(*args):
-        if {leaf.shape[0] for leaf in jax.tree.leaves(args)} != {1}:
-            return batched(*args)
-        return jax.tree.map(lambda leaf: leaf[None], fn(*jax.tree.map(lambda leaf: leaf[0], args)))
-
-    return over_seeds
-
-
-@flax.struct.dataclass
-class TrainState:
-    """Everything a training run carries from one update to the next.
-
-    Attributes:
-      params: agent parameters.
-      opt_state: optimizer state.
-      obs_stats: running observation statistics, `[O]`.
-      reward_scaler: running return statistics and per-env discounted returns `[B]`.
-      env_state: the batched environments, leading axis `[B]`.
-      key: PRNG key of the run.
-      update: `[]` int32, updates done so far.
-    """
-
-    params: Params
-    opt_state: optax.OptState
-    obs_stats: RunningMeanStd
-    reward_scaler: RewardScaler
-    env_state: EnvState
-    key: jax.Array
-    update: jax.Array
-
-
-@flax.struct.dataclass
-class Transition:
-    """One step of all envs, `[B, ...]` (a rollout stacks them to `[T, B, ...]`).
-
-    Attributes:
-      obs: `[B, O]` normalized observation acted on.
-      agent_key: `[B, 2]` the key the agent acted with, so the update replays the same network.
-      bins: `[B, D]` int32 chosen bins.
-      log_prob: `[B]` log-probability of `bins` at acting time.
-      value: `[B]` V(obs) at acting time.
-      next_obs: `[B, O]` normalized observation reached, before auto-reset.
-      reward: `[B]` (scaled) reward.
-      terminated: `[B]` bool, next_obs is terminal.
-      done: `[B]` bool, the episode ended (terminated or truncated).
-      completed_return: `[B]` undiscounted return of an episode that ended here, else 0.
-      completed_length: `[B]` int32 length of an episode that ended here, else 0.
-      agent_aux: agent diagnostics `[B]` each.
-    """
-
-    obs: jax.Array
-    agent_key: jax.Array
-    bins: jax.Array
-    log_prob: jax.Array
-    value: jax.Array
-    next_obs: jax.Array
-    reward: jax.Array
-    terminated: jax.Array
-    done: jax.Array
-    completed_return: jax.Array
-    completed_length: jax.Array
-    agent_aux: Metrics
-
-
-@flax.struct.dataclass
-class Batch:
-    """A flat batch of training samples `[M, ...]` for the PPO update."""
-
-    obs: jax.Array
-    agent_key: jax.Array
-    bins: jax.Array
-    log_prob: jax.Array
-    value: jax.Array
-    next_obs: jax.Array
-    advantage: jax.Array
-    target: jax.Array
-
-
-@flax.struct.dataclass
-class OptimizationState:
-    """What `minibatch_step` carries: parameters, optimizer state and a key."""
-
-    params: Params
-    opt_state: optax.OptState
-    key: jax.Array
+from cnap_jax.config import ConfigError, TrainConfig, seed_lanes, validate
+from cnap_jax.envs import VectorEnv, make_env
+from cnap_jax.training.losses import compute_gae, ppo_loss
+from cnap_jax.training.normalization import RewardScaler, RunningMeanStd, normalize_observations
+from cnap_jax.training.records import Batch, Metrics, OptimizationState, TrainState, Transition
+from cnap_jax.training.seeds import vmap_seeds
+from cnap_jax.training.transition_warmup import PRETRAINED_MODULES, PretrainedTransition, pretrain_transition
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
@@ -142,11 +45,6 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
         optax.clip_by_global_norm(ppo.max_grad_norm),
         optax.adam(learning_rate, eps=ppo.adam_eps),
     )
-
-
-def normalize_observations(stats: RunningMeanStd, obs: jax.Array, config: NormalizationConfig) -> jax.Array:
-    """Observations as the agent sees them: standardized and clipped, or unchanged."""
-    return stats.normalize(obs, config.clip) if config.observations else obs
 
 
 def rollout_step(
@@ -357,18 +255,6 @@ def train_iteration(
     metrics["train/env_steps"] = (update * ppo.batch_size).astype(jnp.float32)
     new_state = state.replace(params=optimization.params, opt_state=optimization.opt_state, key=key, update=update)
     return new_state, metrics
-
-
-PRETRAINED_MODULES = ("encoder", "transition")
-"""The CNAP modules that the random-episode pre-training trains."""
-
-
-@flax.struct.dataclass
-class PretrainedTransition:
-    """CNAP's encoder and transition after pre-training on random episodes, and those episodes' observation statistics."""
-
-    modules: dict[str, Params]
-    obs_stats: RunningMeanStd
 
 
 @dataclasses.dataclass(frozen=True)

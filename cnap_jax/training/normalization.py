@@ -10,6 +10,8 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from cnap_jax.config import NormalizationConfig
+
 _EPSILON = 1e-8
 
 
@@ -87,3 +89,8 @@ class RewardScaler:
         scaled = jnp.clip(reward / jnp.sqrt(return_stats.var + _EPSILON), -clip, clip)
         discounted_return = jnp.where(done, 0.0, discounted_return)
         return RewardScaler(discounted_return=discounted_return, return_stats=return_stats), scaled
+
+
+def normalize_observations(stats: RunningMeanStd, obs: jax.Array, config: NormalizationConfig) -> jax.Array:
+    """Observations as the agent sees them: standardized and clipped, or unchanged."""
+    return stats.normalize(obs, config.clip) if config.observations else obs

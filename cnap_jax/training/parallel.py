@@ -26,7 +26,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cnap_jax.config import ConfigError
-from cnap_jax.training.loop import Metrics, Trainer, TrainState, vmap_seeds
+from cnap_jax.training.loop import Trainer
+from cnap_jax.training.records import Metrics, TrainState
+from cnap_jax.training.seeds import vmap_seeds
 
 DEVICE_AXIS = "devices"
 MODES = ("data", "seeds")

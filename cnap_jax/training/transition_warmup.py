@@ -9,6 +9,7 @@ when PPO starts.
 
 from __future__ import annotations
 
+import flax.struct
 import jax
 import optax
 
@@ -18,6 +19,18 @@ from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.envs import VectorEnv
 from cnap_jax.agents.networks import Params
 from cnap_jax.training.normalization import RunningMeanStd
+
+
+PRETRAINED_MODULES = ("encoder", "transition")
+"""The CNAP modules that the random-episode pre-training trains."""
+
+
+@flax.struct.dataclass
+class PretrainedTransition:
+    """CNAP's encoder and transition after pre-training on random episodes, and those episodes' observation statistics."""
+
+    modules: dict[str, Params]
+    obs_stats: RunningMeanStd
 
 
 def collect_random_transitions(key: jax.Array, env: VectorEnv, num_bins: int) -> tuple[jax.Array, jax.Array, jax.Array]:
