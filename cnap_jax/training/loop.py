@@ -29,7 +29,7 @@ from cnap_jax.config import ConfigError, TrainConfig, seed_lanes, validate
 from cnap_jax.envs import VectorEnv, make_env
 from cnap_jax.training.losses import compute_gae, ppo_loss
 from cnap_jax.training.normalization import RewardScaler, RunningMeanStd, normalize_observations
-from cnap_jax.training.records import Batch, Metrics, OptimizationState, TrainState, Transition
+from cnap_jax.training.records import Batch, Metrics, OptimizationState, TrainState, RolloutStep
 from cnap_jax.training.seeds import vmap_seeds
 from cnap_jax.training.transition_warmup import PRETRAINED_MODULES, PretrainedTransition, pretrain_transition
 
@@ -49,7 +49,7 @@ def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
 
 def rollout_step(
     state: TrainState, _: Any, *, agent: Agent, env: VectorEnv, config: TrainConfig
-) -> tuple[TrainState, Transition]:
+) -> tuple[TrainState, RolloutStep]:
     """Acts in every env once and records the transition."""
     num_envs = env.num_envs
     key, act_key, sample_key = jax.random.split(state.key, 3)
@@ -73,7 +73,7 @@ def rollout_step(
         )
     next_obs = normalize_observations(obs_stats, env_state.final_obs, config.normalization)
 
-    transition = Transition(
+    transition = RolloutStep(
         obs=obs,
         agent_key=agent_keys,
         bins=bins,
@@ -150,7 +150,7 @@ def minibatch_step(
 
 
 def bootstrap_values(
-    state: TrainState, transitions: Transition, key: jax.Array, *, agent: Agent, env: VectorEnv, config: TrainConfig
+    state: TrainState, transitions: RolloutStep, key: jax.Array, *, agent: Agent, env: VectorEnv, config: TrainConfig
 ) -> jax.Array:
     """V(s'_t) `[T, B]` of the states the rollout reached, for GAE; `state` is the state after it.
 
@@ -175,7 +175,7 @@ def bootstrap_values(
     return following.at[truncated_index].set(values[num_envs:], mode="drop").reshape(unroll_length, num_envs)
 
 
-def make_batch(transitions: Transition, next_values: jax.Array, config: TrainConfig) -> Batch:
+def make_batch(transitions: RolloutStep, next_values: jax.Array, config: TrainConfig) -> Batch:
     """GAE over a `[T, B]` rollout with `next_values` `[T, B]` V(s'_t), flattened to `[T * B]` samples."""
     advantages, targets = compute_gae(
         rewards=transitions.reward,
@@ -199,7 +199,7 @@ def make_batch(transitions: Transition, next_values: jax.Array, config: TrainCon
     return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), batch)
 
 
-def episode_metrics(transitions: Transition) -> Metrics:
+def episode_metrics(transitions: RolloutStep) -> Metrics:
     """Mean return and length of the episodes that ended during a rollout (NaN if none)."""
     count = transitions.done.sum()
     mean = lambda x: jnp.where(count > 0, x.sum() / jnp.maximum(count, 1), jnp.nan)  # noqa: E731

@@ -37,7 +37,7 @@ class TrainState:
 
 
 @flax.struct.dataclass
-class Transition:
+class RolloutStep:
     """One step of all envs, `[B, ...]` (a rollout stacks them to `[T, B, ...]`).
 
     Attributes:
