@@ -263,7 +263,7 @@ def validate(config: TrainConfig) -> None:
 def preset(env: str, name: str = "paper") -> TrainConfig:
     """The named preset for an environment.
 
-    `paper` is the paper's regime (DEVELOPERS.md): on MountainCarContinuous 20 rollouts of
+    `paper` is the paper's regime: on MountainCarContinuous 20 rollouts of
     5 parallel episodes of 999 steps, 1 epoch, lr 1e-3, value coefficient 1, entropy 0.01,
     10 bins; on MuJoCo 1e6 steps, one env, 2048-step rollouts, 10 epochs x 32 minibatches,
     11 bins. `fast` is massively parallel for a GPU, like Brax's own PPO settings.

@@ -1,7 +1,7 @@
 """Pretrains a value-iteration executor on random MDPs, and evaluates executors.
 
 ``python -m cnap_jax.pretrain --graph erdos_renyi`` (or ``--graph binary``, or
-``--graph cartpole_tree``: the authors' one fixed cartpole graph, ``mdp_graphs.cartpole_tree_mdp``)
+``--graph cartpole_tree``: the authors' one fixed cartpole graph, ``gnn_executor.graphs.cartpole_tree_mdp``)
 trains an :class:`~cnap_jax.gnn_executor.processor.Executor` teacher-forced per value-iteration
 step: every update draws fresh random MDPs (with 2 to 8 actions for Erdős–Rényi),
 computes their exact value-iteration trajectories ``v_0 .. v_T``, and draws steps

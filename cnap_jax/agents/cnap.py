@@ -271,7 +271,7 @@ def execute_tree(processor_params: Any, node_latents: list[jax.Array], edge_late
     """d synchronous processor rounds over a tree; returns the root's latent `[H]`.
 
     Each round, every node of level l < d takes the max over its K children's messages
-    (`executor.tree_step`, the dense path); the leaves receive no message, so their update
+    (`processor.tree_step`, the dense path); the leaves receive no message, so their update
     aggregates 0, exactly as a padded graph's node without incoming edges.
     """
     depth = len(edge_latents)

@@ -133,7 +133,7 @@ def mountaincar_frames(positions: np.ndarray, width: int, height: int) -> np.nda
 
 
 def episode_frames(env_name: str, inner_states: Any, width: int = 320, height: int = 240) -> np.ndarray:
-    """Frames `[L, height, width, 3]` of the inner env states `[L, ...]` of `evaluation.record_episode`."""
+    """Frames `[L, height, width, 3]` of the inner env states `[L, ...]` of `episodes.record_episode`."""
     if env_name == "mountaincar":
         return mountaincar_frames(np.asarray(inner_states)[:, 0], width, height)
     # brax envs keep MuJoCo's state in State.pipeline_state; the swimmer's inner state is it.

@@ -93,7 +93,7 @@ def load_run(run_dir: Path | str) -> TrainedRun:
 
 
 def record_seed_episode(run: TrainedRun, greedy: bool, seed_index: int = 0) -> tuple[Any, float]:
-    """`evaluation.record_episode` for one seed of the run (default: the first), with its evaluation key."""
+    """`episodes.record_episode` for one seed of the run (default: the first), with its evaluation key."""
     config = run.config
     params, obs_stats = jax.tree.map(lambda leaf: leaf[seed_index], (run.state.params, run.state.obs_stats))
     return record_episode(

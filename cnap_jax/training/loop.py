@@ -29,7 +29,7 @@ from cnap_jax.config import ConfigError, TrainConfig, seed_lanes, validate
 from cnap_jax.envs import VectorEnv, make_env
 from cnap_jax.training.losses import compute_gae, ppo_loss
 from cnap_jax.training.normalization import RewardScaler, RunningMeanStd, normalize_observations
-from cnap_jax.training.records import Batch, Metrics, OptimizationState, TrainState, RolloutStep
+from cnap_jax.training.records import Batch, Metrics, OptimizationState, RolloutStep, TrainState
 from cnap_jax.training.seeds import vmap_seeds
 from cnap_jax.training.transition_warmup import PRETRAINED_MODULES, PretrainedTransition, pretrain_transition
 
