@@ -23,8 +23,8 @@ from pathlib import Path
 import jax
 import tyro
 
-from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, restore_executor
 from cnap_jax.gnn_executor.graphs import BINARY_NUM_ACTIONS, GRAPH_TYPES
+from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, restore_executor
 from cnap_jax.pretrain import evaluate, sample_graphs, summarize
 
 SIZES = ((20, 5), (50, 10), (100, 20))
@@ -81,7 +81,7 @@ def evaluate_cell(params, graph_type: str, num_states: int, num_actions: int, co
 
 
 def main(config: EvalConfig) -> None:
-    started = datetime.datetime.now(datetime.timezone.utc)
+    started = datetime.datetime.now(datetime.UTC)
     executors = {name: restore_executor(name) for name in config.executors}
     lines = [
         "# Executor evaluation",
@@ -139,7 +139,7 @@ def main(config: EvalConfig) -> None:
                 )
                 print(lines[-1], f"({time.perf_counter() - cell_start:.0f} s)", flush=True)
         lines.append("")
-    elapsed = datetime.datetime.now(datetime.timezone.utc) - started
+    elapsed = datetime.datetime.now(datetime.UTC) - started
     lines.append(f"Evaluation took {elapsed.total_seconds():.0f} s.")
     config.out.write_text("\n".join(lines) + "\n")
     print(f"wrote {config.out}")

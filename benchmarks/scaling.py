@@ -18,8 +18,8 @@ import jax
 import tyro
 
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
-from cnap_jax.training.parallel import initialize_distributed, make_mesh, parallel_functions
 from cnap_jax.training.loop import make_train
+from cnap_jax.training.parallel import initialize_distributed, make_mesh, parallel_functions
 
 
 @dataclasses.dataclass(frozen=True)

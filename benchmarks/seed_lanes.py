@@ -21,7 +21,6 @@ import time
 
 import jax
 import tyro
-
 from throughput import benchmark_config
 
 from cnap_jax.training.loop import make_train

@@ -31,6 +31,11 @@ import orbax.checkpoint as ocp
 import tqdm
 import tyro
 
+from cnap_jax.config import ConfigError, TrainConfig, preset, validate
+from cnap_jax.envs import make_env
+from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
+from cnap_jax.runs.episodes import evaluate_seeds, format_summaries, summarize
+from cnap_jax.runs.run_folder import abstract_train_state, eval_keys, train_keys, trainer_for
 from cnap_jax.training.checkpoints import (
     CHECKPOINT_DIR,
     Checkpoint,
@@ -41,14 +46,9 @@ from cnap_jax.training.checkpoints import (
     restore_latest,
     set_aside,
 )
-from cnap_jax.config import ConfigError, TrainConfig, preset, validate
-from cnap_jax.envs import make_env
-from cnap_jax.runs.episodes import evaluate_seeds, format_summaries, summarize
-from cnap_jax.training.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
-from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
-from cnap_jax.training.metrics_log import RunLogger, read_metrics
-from cnap_jax.runs.run_folder import abstract_train_state, eval_keys, train_keys, trainer_for
 from cnap_jax.training.loop import Trainer
+from cnap_jax.training.metrics_log import RunLogger, read_metrics
+from cnap_jax.training.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.training.records import TrainState
 from cnap_jax.training.seeds import vmap_seeds
 

@@ -26,7 +26,8 @@ import dataclasses
 import functools
 import pathlib
 import warnings
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import flax.struct
 import jax

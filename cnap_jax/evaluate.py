@@ -19,10 +19,10 @@ from pathlib import Path  # noqa: E402
 
 import tyro  # noqa: E402
 
-from cnap_jax.training.checkpoints import CheckpointError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402
 from cnap_jax.runs.run_folder import eval_keys, load_run, record_seed_episode  # noqa: E402
+from cnap_jax.training.checkpoints import CheckpointError  # noqa: E402
 
 
 @dataclasses.dataclass(frozen=True)

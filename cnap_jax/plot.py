@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from cnap_jax.training.checkpoints import config_from_json
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
+from cnap_jax.training.checkpoints import config_from_json
 from cnap_jax.training.metrics_log import read_metrics
 
 

@@ -89,7 +89,7 @@ class Variant:
         ])
 
     @property
-    def ppo_reference(self) -> "Variant":
+    def ppo_reference(self) -> Variant:
         """The PPO Baseline row this row is compared with: same bins, init and preset."""
         return Variant("ppo", self.bins, policy_head_init=self.policy_head_init, preset=self.preset)
 

@@ -13,6 +13,9 @@ import optax
 import pytest
 import tyro
 
+from cnap_jax.cli import NonFiniteError, TrainArgs, config_from_args, find_non_finite, main, train_run
+from cnap_jax.config import ENVS, PRESETS, preset
+from cnap_jax.runs.run_folder import abstract_train_state, train_keys
 from cnap_jax.training.checkpoints import (
     CheckpointError,
     CheckpointSettings,
@@ -20,9 +23,6 @@ from cnap_jax.training.checkpoints import (
     config_to_json,
     restore_latest,
 )
-from cnap_jax.cli import NonFiniteError, TrainArgs, config_from_args, find_non_finite, main, train_run
-from cnap_jax.config import ENVS, PRESETS, preset
-from cnap_jax.runs.run_folder import abstract_train_state, train_keys
 from cnap_jax.training.loop import make_train
 from tiny_runs import (
     NUM_UPDATES,

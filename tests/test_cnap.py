@@ -11,11 +11,11 @@ import optax
 import pytest
 
 from cnap_jax.agents import samplers
-from cnap_jax.training.checkpoints import config_from_json, config_to_json
 from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, SharedInputDense, TreeSpec, execute_tree
 from cnap_jax.config import SAMPLERS, AgentConfig, ConfigError, PPOConfig, TrainConfig
 from cnap_jax.gnn_executor.processor import Processor, init_executor, processor_params_of
 from cnap_jax.runs.run_folder import train_keys
+from cnap_jax.training.checkpoints import config_from_json, config_to_json
 from cnap_jax.training.loop import make_train, train_iteration
 
 PROCESSOR = processor_params_of(init_executor(jax.random.PRNGKey(0), 50))

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cnap_jax.gnn_executor.graphs import dense_transitions, generate_mdp, graph_from_dense
 from cnap_jax.gnn_executor.processor import (
     SHIPPED_EXECUTORS,
     Executor,
@@ -19,7 +20,6 @@ from cnap_jax.gnn_executor.processor import (
     save_executor,
     tree_step,
 )
-from cnap_jax.gnn_executor.graphs import dense_transitions, generate_mdp, graph_from_dense
 
 HIDDEN = 8
 

@@ -16,8 +16,8 @@ import pytest
 import tensorboardX
 
 from cnap_jax import stats
-from cnap_jax.training.checkpoints import config_to_json
 from cnap_jax.config import preset
+from cnap_jax.training.checkpoints import config_to_json
 from tiny_runs import xla_cache_env
 
 EXPERIMENTS = Path(__file__).parents[1] / "experiments"

@@ -24,7 +24,7 @@ def tiny_config(env: str = "mountaincar", **ppo_changes) -> TrainConfig:
     )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def trained(env: str):
     trainer = make_train(tiny_config(env))
     keys = jax.random.split(jax.random.PRNGKey(0), 2)

@@ -34,8 +34,8 @@ import jax
 import jax.numpy as jnp
 
 from cnap_jax.agents import samplers
-from cnap_jax.gnn_executor.processor import leaf_step, tree_step
 from cnap_jax.agents.networks import AgentOutput, Encoder, Params, PolicyValueHeads
+from cnap_jax.gnn_executor.processor import leaf_step, tree_step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,7 +183,7 @@ class CNAPNetwork(nn.Module):
         children = self.next_embedding(parents, one_hots)
         return children, one_hots
 
-    def grow_tree(self, obs: jax.Array, key: jax.Array) -> "PlanningTree":
+    def grow_tree(self, obs: jax.Array, key: jax.Array) -> PlanningTree:
         """Encodes obs and grows its planning tree, projected to the executor's width."""
         tree = self.tree
         K = tree.num_neighbours

@@ -18,11 +18,11 @@ import dataclasses
 from typing import Any, Protocol
 
 import flax.linen as nn
-from flax.linen.initializers import orthogonal as flax_orthogonal
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax.linen.initializers import orthogonal as flax_orthogonal
 
 Params = Any
 

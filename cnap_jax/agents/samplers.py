@@ -13,7 +13,7 @@ pass; for the learned samplers they carry straight-through gradients to their in
 from __future__ import annotations
 
 import itertools
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

@@ -31,14 +31,14 @@ class RunningMeanStd:
     count: jax.Array
 
     @classmethod
-    def create(cls, shape: tuple[int, ...] = ()) -> "RunningMeanStd":
+    def create(cls, shape: tuple[int, ...] = ()) -> RunningMeanStd:
         return cls(
             mean=jnp.zeros(shape, jnp.float32),
             var=jnp.ones(shape, jnp.float32),
             count=jnp.asarray(1e-4, jnp.float32),
         )
 
-    def update(self, batch: jax.Array) -> "RunningMeanStd":
+    def update(self, batch: jax.Array) -> RunningMeanStd:
         """Folds a batch `[B, ...]` into the statistics."""
         batch_mean = jnp.mean(batch, axis=0)
         batch_var = jnp.var(batch, axis=0)
@@ -67,12 +67,12 @@ class RewardScaler:
     return_stats: RunningMeanStd
 
     @classmethod
-    def create(cls, num_envs: int) -> "RewardScaler":
+    def create(cls, num_envs: int) -> RewardScaler:
         return cls(discounted_return=jnp.zeros((num_envs,), jnp.float32), return_stats=RunningMeanStd.create())
 
     def update_and_scale(
         self, reward: jax.Array, done: jax.Array, gamma: float, clip: float
-    ) -> tuple["RewardScaler", jax.Array]:
+    ) -> tuple[RewardScaler, jax.Array]:
         """Updates the statistics with one step of rewards and returns them scaled.
 
         Args:

@@ -14,12 +14,11 @@ import jax
 import optax
 
 from cnap_jax.agents.cnap import CNAPAgent
-from cnap_jax.config import TrainConfig
 from cnap_jax.agents.discretization import bins_to_actions
-from cnap_jax.envs import VectorEnv
 from cnap_jax.agents.networks import Params
+from cnap_jax.config import TrainConfig
+from cnap_jax.envs import VectorEnv
 from cnap_jax.training.normalization import RunningMeanStd
-
 
 PRETRAINED_MODULES = ("encoder", "transition")
 """The CNAP modules that the random-episode pre-training trains."""
