@@ -24,8 +24,8 @@ import jax
 import tyro
 
 from cnap_jax.gnn_executor.graphs import BINARY_NUM_ACTIONS, GRAPH_TYPES
+from cnap_jax.gnn_executor.imitation import evaluate, sample_graphs, summarize
 from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, restore_executor
-from cnap_jax.pretrain import evaluate, sample_graphs, summarize
 
 SIZES = ((20, 5), (50, 10), (100, 20))
 

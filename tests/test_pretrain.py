@@ -9,9 +9,10 @@ import pytest
 import tyro
 
 from cnap_jax.config import ConfigError
+from cnap_jax.gnn_executor.imitation import PretrainConfig, evaluate, held_out_graphs, summarize
 from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, load_executor, restore_executor
 from cnap_jax.gnn_executor.value_iteration import value_iteration
-from cnap_jax.pretrain import PretrainConfig, evaluate, held_out_graphs, main, summarize
+from cnap_jax.pretrain import main
 
 TINY = dict(
     num_states=8,
