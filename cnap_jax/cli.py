@@ -46,6 +46,7 @@ from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds, format_summaries, summarize
 from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
+from cnap_jax.run_lock import LOCK_FILE, RunLocked, hold_run_folder
 from cnap_jax.run_logging import RunLogger, read_metrics
 from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
 from cnap_jax.train import TrainState, Trainer, vmap_seeds
@@ -378,14 +379,29 @@ def _write_atomically(path: Path, text: str) -> None:
     os.replace(temporary, path)
 
 
-def prepare_new_run(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings]:
+def new_run_dir(args: TrainArgs) -> Path:
+    """The folder a new run of `args` trains into: `--out/--name`, by default `ENV-AGENT-TIMESTAMP`.
+
+    Raises:
+      ConfigError: the settings are invalid (checked first, so that no folder is made for them).
+    """
+    config = config_from_args(args)
+    name = args.name or f"{config.env}-{config.agent.kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return (args.out / name).absolute()
+
+
+def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Trainer, Path, CheckpointSettings]:
+    """The trainer, run folder (default: `new_run_dir(args)`) and checkpoint settings of a new run.
+
+    Raises:
+      CheckpointError: the run folder holds something already (its lock file aside).
+    """
     config = config_from_args(args)
     trainer = trainer_for(config)
-    name = args.name or f"{config.env}-{config.agent.kind}-{time.strftime('%Y%m%d-%H%M%S')}"
-    run_dir = (args.out / name).absolute()
+    run_dir = run_dir or new_run_dir(args)
     if (run_dir / CHECKPOINT_DIR).exists():
         raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
-    if run_dir.exists() and any(run_dir.iterdir()):
+    if run_dir.exists() and any(path.name != LOCK_FILE for path in run_dir.iterdir()):
         raise CheckpointError(f"{run_dir} exists and is not empty; choose another --name or --out.")
     settings = CheckpointSettings(
         every=args.checkpoint_every or chunk_size(config.ppo.num_updates),
@@ -412,22 +428,7 @@ def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, 
     return trainer_for(config), run_dir, settings, checkpoint
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(TrainArgs, args=argv)
-    initialize_distributed()
-    try:
-        for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
-            if value is not None and value < 1:
-                raise ConfigError(f"{flag} must be positive; got {value}.")
-        resume = None
-        if args.resume is not None:
-            trainer, run_dir, settings, resume = prepare_resume(args)
-        else:
-            trainer, run_dir, settings = prepare_new_run(args)
-        check_divisible(trainer, make_mesh(args.devices), args.parallel)
-    except (ConfigError, CheckpointError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+def _print_header(trainer: Trainer, args: TrainArgs) -> None:
     config = trainer.config
     ppo = config.ppo
     num_devices = args.devices or jax.device_count()
@@ -437,8 +438,19 @@ def main(argv: list[str] | None = None) -> int:
         f"{config.agent.num_bins} bins, {num_devices} {jax.devices()[0].platform} device(s)"
         + (f", {args.parallel} parallel" if num_devices > 1 else "")
     )
+
+
+def _train_locked(args: TrainArgs, run_dir: Path) -> int:
+    """Prepares, trains and evaluates the run in `run_dir`, whose lock this process holds; returns the exit code."""
+    resume = None
+    if args.resume is not None:
+        trainer, run_dir, settings, resume = prepare_resume(args)
+    else:
+        trainer, run_dir, settings = prepare_new_run(args, run_dir)
+    check_divisible(trainer, make_mesh(args.devices), args.parallel)
+    _print_header(trainer, args)
     if resume is not None:
-        print(f"resuming {run_dir} from checkpoint {resume.step} of {ppo.num_updates} updates")
+        print(f"resuming {run_dir} from checkpoint {resume.step} of {trainer.config.ppo.num_updates} updates")
     try:
         train_run(
             trainer, run_dir, settings, resume, args.wandb_project if args.wandb else None, args.devices, args.parallel
@@ -447,3 +459,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 3
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(TrainArgs, args=argv, prog="python -m cnap_jax.train")
+    initialize_distributed()
+    try:
+        for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
+            if value is not None and value < 1:
+                raise ConfigError(f"{flag} must be positive; got {value}.")
+        if args.resume is not None and not args.resume.is_dir():
+            raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
+        run_dir = args.resume.absolute() if args.resume is not None else new_run_dir(args)
+        with hold_run_folder(run_dir):
+            return _train_locked(args, run_dir)
+    except (ConfigError, CheckpointError, RunLocked) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
