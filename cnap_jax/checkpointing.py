@@ -16,13 +16,15 @@ first and falls back to older ones, reporting why each newer one was rejected.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import logging
 import math
 import shutil
 import time
 import typing
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import jax
 import numpy as np
@@ -30,14 +32,27 @@ import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
 from cnap_jax.executor import params_sha256
+from cnap_jax.failures import WriteFailed, first_line
 
 CHECKPOINT_DIR = "checkpoints"
+FINAL_PARAMS_DIR = "params"
+"""Where a finished run keeps its final parameters and observation statistics (without optimizer state)."""
 SET_ASIDE_DIR = "rejected_checkpoints"
 """Where `set_aside` moves rejected steps, so that nothing written is deleted."""
 
 
 # save_interval_steps and create are set to what read_only implies, which orbax would warn about.
 _READ_ONLY = ocp.CheckpointManagerOptions(read_only=True, save_interval_steps=0, create=False)
+
+
+class _ReadOnlyNotice(logging.Filter):
+    """Drops orbax's warning that a manager opened with `_READ_ONLY` is read only: it is, on purpose."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Given directory is read only")
+
+
+logging.getLogger("absl").addFilter(_ReadOnlyNotice())
 
 
 class CheckpointError(RuntimeError):
@@ -149,13 +164,26 @@ class RunCheckpointer:
         self._manager = ocp.CheckpointManager(
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=settings.keep, create=True)
         )
+        self._state_bytes = 0
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Reports a failed write, this one's or an earlier one's that orbax finished in the background, as `WriteFailed`."""
+        try:
+            yield
+        except Exception as error:  # noqa: BLE001 - orbax and tensorstore raise many kinds.
+            raise WriteFailed(self.directory, self._state_bytes, error) from error
 
     def save(self, state: Any) -> int:
         """Starts writing `state` (all seeds, `[S, ...]`) as the step of its update counter; returns the step.
 
         The state is copied to the host here, so training may go on while orbax writes it.
+
+        Raises:
+          WriteFailed: this write, or the one before it, failed (a full disk, for example).
         """
         host_state = jax.device_get(state)
+        self._state_bytes = sum(np.asarray(leaf).nbytes for leaf in jax.tree.leaves(host_state))
         step = int(np.asarray(host_state.update).flat[0])  # Seeds train in lockstep.
         meta = {
             "update": step,
@@ -165,10 +193,11 @@ class RunCheckpointer:
             "jax_version": jax.__version__,
             "saved_at": time.strftime("%Y-%m-%d %H:%M:%S"),
         }
-        self._manager.save(
-            step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(_fill_empty(host_state)), meta=ocp.args.JsonSave(meta)),
-        )
+        with self._writing():
+            self._manager.save(
+                step,
+                args=ocp.args.Composite(state=ocp.args.StandardSave(_fill_empty(host_state)), meta=ocp.args.JsonSave(meta)),
+            )
         return step
 
     def latest_step(self) -> int | None:
@@ -179,9 +208,16 @@ class RunCheckpointer:
         return self.directory / str(step)
 
     def close(self) -> None:
-        """Waits for pending writes to finish."""
-        self._manager.wait_until_finished()
-        self._manager.close()
+        """Waits for pending writes to finish.
+
+        Raises:
+          WriteFailed: one of them failed.
+        """
+        try:
+            with self._writing():
+                self._manager.wait_until_finished()
+        finally:
+            self._manager.close()
 
 
 def _restore_step(
@@ -208,6 +244,10 @@ def _restore_step(
         raise ValueError("its contents do not match the checksum written with it")
     settings = CheckpointSettings(**meta["settings"])
     return Checkpoint(step=step, state=state, config=config, settings=settings, rejected=())
+
+
+_LISTING_ATTEMPTS = 5
+"""How often `restore_latest` lists a run's steps again when a live run removes one while orbax lists them."""
 
 
 def restore_latest(

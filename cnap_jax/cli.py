@@ -20,6 +20,8 @@ import functools
 import json
 import math
 import os
+import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -33,6 +35,7 @@ import tyro
 
 from cnap_jax.checkpointing import (
     CHECKPOINT_DIR,
+    FINAL_PARAMS_DIR,
     Checkpoint,
     CheckpointError,
     CheckpointSettings,
@@ -41,14 +44,17 @@ from cnap_jax.checkpointing import (
     restore_latest,
     set_aside,
 )
-from cnap_jax.config import ConfigError, TrainConfig, preset, validate
+from cnap_jax.config import ConfigError, TrainConfig, check_agent_overrides, preset, total_steps_rounding, validate
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds, format_summaries, summarize
+from cnap_jax.failures import close_all, quiet_library_noise, report
+from cnap_jax.memory_estimate import check_fits
 from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.run_lock import LOCK_FILE, RunLocked, hold_run_folder
 from cnap_jax.run_logging import RunLogger, read_metrics
 from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
+from cnap_jax.stopping import StopRequests, TrainingStopped, stop_requests
 from cnap_jax.train import TrainState, Trainer, vmap_seeds
 
 DEFAULT_KEEP_CHECKPOINTS = 3
@@ -116,6 +122,10 @@ class TrainArgs:
     """Also log to Weights & Biases (needs pip install wandb)."""
     wandb_project: str = "cnap_jax"
     """Weights & Biases project for --wandb."""
+    debug: bool = False
+    """Show the full traceback of a failure instead of its one-sentence description."""
+    time_limit: float | None = None
+    """Seconds this process may train for: before a chunk that would pass it, save a checkpoint and exit with 124 (continue with --resume)."""
 
 
 class NonFiniteError(RuntimeError):
@@ -148,6 +158,7 @@ def config_from_args(args: TrainArgs) -> TrainConfig:
         "pretrain_episodes": args.pretrain_episodes,
     }
     given = lambda overrides: {k: v for k, v in overrides.items() if v is not None}  # noqa: E731
+    check_agent_overrides(args.agent, [name for name in given(agent_overrides) if name != "kind"])
     config = dataclasses.replace(
         config,
         ppo=dataclasses.replace(config.ppo, **given(ppo_overrides)),
@@ -206,18 +217,36 @@ def find_non_finite(metrics: dict[str, np.ndarray], params_finite: object, first
     return None
 
 
+def stop_if_requested(stop: StopRequests, next_chunk_seconds: float, states: TrainState, checkpointer: RunCheckpointer) -> None:
+    """Saves `states` and raises `TrainingStopped` if a signal or the time limit asks training to stop."""
+    requested = stop.reason(next_chunk_seconds)
+    if requested is None:
+        return
+    reason, exit_code = requested
+    step = int(np.asarray(jax.device_get(states.update)).flat[0])
+    if checkpointer.latest_step() != step:
+        checkpointer.save(states)
+    raise TrainingStopped(
+        f"stopped by {reason} after update {step} of {checkpointer.config.ppo.num_updates}; checkpoint "
+        f"{checkpointer.step_path(step)} saved. Continue with: {_RESUME} {checkpointer.directory.parent}",
+        exit_code,
+    )
+
+
 def train_in_chunks(
     trainer: Trainer,
     states: TrainState,
     checkpointer: RunCheckpointer,
     logger: RunLogger,
     layout: Layout,
+    stop: StopRequests | None = None,
 ) -> tuple[TrainState, float]:
     """Trains all seeds from their current update to the end in jitted chunks, laid out by `layout`.
 
     Between chunks it logs the chunk's metrics, checks losses, gradients and parameters
     for NaN and inf, reports return and steps/s, and checkpoints every
-    `checkpointer.settings.every` updates and after the last.
+    `checkpointer.settings.every` updates and after the last. Before each chunk, and after
+    the last, it stops if `stop` asks it to (see `stop_if_requested`).
 
     Returns:
       The final states and the wall time of the chunks.
@@ -225,7 +254,9 @@ def train_in_chunks(
     Raises:
       NonFiniteError: a chunk produced a non-finite loss, gradient or parameter; nothing of
         it was checkpointed.
+      TrainingStopped: `stop` asked training to stop; the states were checkpointed.
     """
+    stop = stop or StopRequests()
     config = trainer.config
     num_updates = config.ppo.num_updates
     start = int(np.asarray(states.update).flat[0])
@@ -244,7 +275,7 @@ def train_in_chunks(
         return states, metrics, params_finite
 
     steps_per_chunk = chunk * config.ppo.batch_size * config.num_seeds
-    elapsed = 0.0
+    elapsed = chunk_seconds = 0.0
     bar = tqdm.tqdm(
         total=num_updates * config.ppo.batch_size,
         initial=start * config.ppo.batch_size,
@@ -254,6 +285,7 @@ def train_in_chunks(
     )
     with bar:
         for first in range(start, num_updates, chunk):
+            stop_if_requested(stop, chunk_seconds, states, checkpointer)
             chunk_start = time.perf_counter()
             states, metrics, params_finite = run_chunk(states)
             metrics, params_finite = jax.device_get((metrics, params_finite))
@@ -274,6 +306,7 @@ def train_in_chunks(
                 postfix["steps/s"] = f"{steps_per_chunk / chunk_seconds:,.0f}"
             bar.set_postfix(postfix)
             bar.update(chunk * config.ppo.batch_size)
+    stop_if_requested(stop, 0.0, states, checkpointer)
     return states, elapsed
 
 
@@ -289,6 +322,7 @@ def train_run(
     wandb_project: str | None = None,
     devices: int = 1,
     parallel: str = "data",
+    time_limit: float | None = None,
 ) -> tuple[TrainState, dict[str, np.ndarray]]:
     """Trains a new run in `run_dir`, or continues `resume`, then evaluates it and writes the run folder.
 
@@ -300,6 +334,7 @@ def train_run(
       wandb_project: also log to this Weights & Biases project.
       devices: devices to train on (0: all).
       parallel: 'data' or 'seeds', see `cnap_jax.parallel`.
+      time_limit: seconds training may take from here; see `cnap_jax.stopping`.
 
     Returns:
       The final train states of all seeds `[S, ...]`, and the evaluation returns `[S, E]` of
@@ -307,6 +342,7 @@ def train_run(
 
     Raises:
       NonFiniteError: the NaN guard stopped training.
+      TrainingStopped: SIGTERM, SIGINT or the time limit stopped training after a checkpoint.
     """
     config = trainer.config
     lanes = config.seeds_by_sampler()  # Reported apart.
@@ -324,13 +360,14 @@ def train_run(
     checkpointer = RunCheckpointer(run_dir, config, settings)
     logger = RunLogger(run_dir, config, None if resume is None else resume.step, wandb_project)
     try:
-        if resume is None:
-            init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
-            states = init(keys)
-            checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
-        else:
-            states = jax.device_put(resume.state, layout.states)
-        states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger, layout)
+        with stop_requests(time_limit) as stop:
+            if resume is None:
+                init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
+                states = init(keys)
+                checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
+            else:
+                states = jax.device_put(resume.state, layout.states)
+            states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger, layout, stop)
 
         eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
         returns = evaluate_seeds(
@@ -339,9 +376,10 @@ def train_run(
         for mode, mode_returns in returns.items():
             print("\n".join(format_summaries(config, mode, mode_returns)))
         logger.log_eval(returns, config.ppo.num_updates)
-    finally:
-        checkpointer.close()
-        logger.close()
+    except BaseException as error:
+        close_all((checkpointer.close, logger.close), error)
+        raise
+    close_all((checkpointer.close, logger.close))
 
     _write_atomically(
         run_dir / "eval.json",
@@ -363,7 +401,7 @@ def train_run(
     )
     plot_learning_curves(curves, run_dir / "learning_curve.png", title=config.env)
     with ocp.StandardCheckpointer() as exporter:
-        exporter.save(run_dir / "params", {"params": states.params, "obs_stats": states.obs_stats}, force=True)
+        exporter.save(run_dir / FINAL_PARAMS_DIR, {"params": states.params, "obs_stats": states.obs_stats}, force=True)
     print(f"trained in {train_seconds:.1f} s; run folder: {run_dir}")
     return states, returns
 
@@ -437,42 +475,96 @@ def _print_header(trainer: Trainer, args: TrainArgs) -> None:
         f"{ppo.num_envs} envs x {ppo.unroll_length} steps ({ppo.num_updates * ppo.batch_size:,} steps), "
         f"{config.agent.num_bins} bins, {num_devices} {jax.devices()[0].platform} device(s)"
         + (f", {args.parallel} parallel" if num_devices > 1 else "")
+        + (f" ({rounding})" if (rounding := total_steps_rounding(ppo)) else "")
     )
 
 
+def _has_checkpoint(run_dir: Path) -> bool:
+    directory = run_dir / CHECKPOINT_DIR
+    return directory.is_dir() and any(path.name.isdigit() for path in directory.iterdir())
+
+
 def _train_locked(args: TrainArgs, run_dir: Path) -> int:
-    """Prepares, trains and evaluates the run in `run_dir`, whose lock this process holds; returns the exit code."""
+    """Prepares, trains and evaluates the run in `run_dir`, whose lock this process holds; returns the exit code.
+
+    A new run that fails before its first checkpoint is removed, so that its name can be used again.
+    """
     resume = None
     if args.resume is not None:
         trainer, run_dir, settings, resume = prepare_resume(args)
     else:
         trainer, run_dir, settings = prepare_new_run(args, run_dir)
     check_divisible(trainer, make_mesh(args.devices), args.parallel)
+    check_fits(trainer, args.devices or jax.device_count())
     _print_header(trainer, args)
     if resume is not None:
         print(f"resuming {run_dir} from checkpoint {resume.step} of {trainer.config.ppo.num_updates} updates")
     try:
         train_run(
-            trainer, run_dir, settings, resume, args.wandb_project if args.wandb else None, args.devices, args.parallel
+            trainer, run_dir, settings, resume, args.wandb_project if args.wandb else None, args.devices, args.parallel,
+            args.time_limit,
         )
     except NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)
         return 3
+    except TrainingStopped as stopped:
+        print(stopped, file=sys.stderr)
+        return stopped.exit_code
+    except BaseException:
+        if resume is None and not _has_checkpoint(run_dir):
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
     return 0
+
+
+def _check_writable_folder(out: Path) -> None:
+    """Raises ConfigError unless `out`, or the nearest folder above it that exists, is a writable folder."""
+    existing = out.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ConfigError(f"--out {out}: {existing} is a file, not a folder; choose another --out.")
+    if not os.access(existing, os.W_OK):
+        raise ConfigError(f"--out {out}: {existing} cannot be written (a read-only file system or no permission); choose another --out.")
+
+
+def check_arguments(args: TrainArgs) -> Path:
+    """Checks what needs neither a trainer nor a compilation; returns the run folder to lock.
+
+    Raises:
+      ConfigError: a flag is invalid, or --out cannot hold a run folder.
+      CheckpointError: --resume names no folder.
+    """
+    for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{flag} must be positive; got {value}.")
+    if args.resume is not None:
+        if not args.resume.is_dir():
+            raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
+        return args.resume.absolute()
+    _check_writable_folder(args.out)
+    return new_run_dir(args)
 
 
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(TrainArgs, args=argv, prog="python -m cnap_jax.train")
     initialize_distributed()
-    try:
-        for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
-            if value is not None and value < 1:
-                raise ConfigError(f"{flag} must be positive; got {value}.")
-        if args.resume is not None and not args.resume.is_dir():
-            raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
-        run_dir = args.resume.absolute() if args.resume is not None else new_run_dir(args)
-        with hold_run_folder(run_dir):
-            return _train_locked(args, run_dir)
-    except (ConfigError, CheckpointError, RunLocked) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    run_dir = args.resume
+    with quiet_library_noise(args.debug):
+        try:
+            run_dir = check_arguments(args)
+            with hold_run_folder(run_dir):
+                return _train_locked(args, run_dir)
+        except (ConfigError, CheckpointError, RunLocked) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            kept = run_dir is not None and _has_checkpoint(run_dir)
+            print("interrupted; " + (f"continue from the newest checkpoint with: {_RESUME} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
+            return 128 + signal.SIGINT
+        except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
+            hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {_RESUME} {run_dir}"
+            return report(error, args.debug, hint if run_dir is not None and _has_checkpoint(run_dir) else "")
+
+
+_RESUME = "python -m cnap_jax.train --resume"

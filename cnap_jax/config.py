@@ -177,9 +177,10 @@ def validate(config: TrainConfig) -> None:
         (config.agent.kind in AGENTS, f"agent.kind must be one of {', '.join(AGENTS)}; got {config.agent.kind!r}."),
         (config.agent.num_bins >= 2, f"agent.num_bins must be at least 2; got {config.agent.num_bins}."),
         (
-            config.agent.executor in EXECUTORS or Path(config.agent.executor).is_dir(),
-            f"agent.executor must be one of {', '.join(EXECUTORS)} or the directory of a pretrained executor; "
-            f"got {config.agent.executor!r}.",
+            # manifest.json is cnap_jax.executor.MANIFEST_FILE; importing that module would pull in jax.
+            config.agent.executor in EXECUTORS or (Path(config.agent.executor) / "manifest.json").is_file(),
+            f"agent.executor must be one of {', '.join(EXECUTORS)} or the directory of a pretrained executor "
+            f"(with its manifest.json); got {config.agent.executor!r}.",
         ),
         (config.agent.sampler in SAMPLERS, f"agent.sampler must be one of {', '.join(SAMPLERS)}; got {config.agent.sampler!r}."),
         (
@@ -200,7 +201,10 @@ def validate(config: TrainConfig) -> None:
         ),
         (config.agent.num_neighbours >= 1, f"agent.num_neighbours must be positive; got {config.agent.num_neighbours}."),
         (1 <= config.agent.gnn_steps <= 3, f"agent.gnn_steps must be 1, 2 or 3; got {config.agent.gnn_steps}."),
-        (config.agent.transition_coef >= 0, f"agent.transition_coef must be non-negative; got {config.agent.transition_coef}."),
+        (
+            math.isfinite(config.agent.transition_coef) and config.agent.transition_coef >= 0,
+            f"agent.transition_coef must be finite and non-negative; got {config.agent.transition_coef}.",
+        ),
         (config.agent.transition_sigma > 0, f"agent.transition_sigma must be positive; got {config.agent.transition_sigma}."),
         (config.agent.gumbel_temperature > 0, f"agent.gumbel_temperature must be positive; got {config.agent.gumbel_temperature}."),
         (config.agent.pretrain_episodes >= 0, f"agent.pretrain_episodes must be non-negative; got {config.agent.pretrain_episodes}."),
@@ -232,8 +236,14 @@ def validate(config: TrainConfig) -> None:
         (0 <= ppo.gamma <= 1, f"ppo.gamma must lie in [0, 1]; got {ppo.gamma}."),
         (0 <= ppo.gae_lambda <= 1, f"ppo.gae_lambda must lie in [0, 1]; got {ppo.gae_lambda}."),
         (ppo.clip_eps > 0, f"ppo.clip_eps must be positive; got {ppo.clip_eps}."),
-        (ppo.value_coef >= 0, f"ppo.value_coef must be non-negative; got {ppo.value_coef}."),
-        (ppo.entropy_coef >= 0, f"ppo.entropy_coef must be non-negative; got {ppo.entropy_coef}."),
+        (
+            math.isfinite(ppo.value_coef) and ppo.value_coef >= 0,
+            f"ppo.value_coef must be finite and non-negative; got {ppo.value_coef}.",
+        ),
+        (
+            math.isfinite(ppo.entropy_coef) and ppo.entropy_coef >= 0,
+            f"ppo.entropy_coef must be finite and non-negative; got {ppo.entropy_coef}.",
+        ),
         (ppo.max_grad_norm > 0, f"ppo.max_grad_norm must be positive; got {ppo.max_grad_norm}."),
         (config.normalization.clip > 0, f"normalization.clip must be positive; got {config.normalization.clip}."),
         (config.num_seeds >= 1, f"num_seeds must be positive; got {config.num_seeds}."),
@@ -242,6 +252,27 @@ def validate(config: TrainConfig) -> None:
     for ok, message in checks:
         if not ok:
             raise ConfigError(message)
+
+
+CNAP_ONLY_FIELDS = ("executor", "sampler", "lane_samplers", "num_neighbours", "gnn_steps", "transition_coef", "pretrain_episodes")
+"""AgentConfig fields that only the cnap agent reads."""
+
+
+def check_agent_overrides(kind: str, overridden: list[str]) -> None:
+    """Raises ConfigError naming the overridden AgentConfig fields that agent `kind` ignores (CNAP's, for ppo)."""
+    ignored = [f"agent.{name}" for name in overridden if kind != "cnap" and name in CNAP_ONLY_FIELDS]
+    if ignored:
+        raise ConfigError(f"{', '.join(ignored)} only apply to the cnap agent; drop them or pass --agent cnap.")
+
+
+def total_steps_rounding(ppo: PPOConfig) -> str | None:
+    """How `total_steps` is rounded down to whole rollouts, for the run's header; None when it is a whole number of them."""
+    if ppo.total_steps % ppo.batch_size == 0:
+        return None
+    return (
+        f"total_steps {ppo.total_steps:,} rounded down to {ppo.num_updates} whole rollouts of "
+        f"{ppo.num_envs} envs x {ppo.unroll_length} steps"
+    )
 
 
 def preset(env: str, name: str = "paper") -> TrainConfig:

@@ -43,10 +43,14 @@ def _describe(holder: dict | None) -> str:
 def hold_run_folder(run_dir: Path) -> Iterator[None]:
     """Holds the exclusive lock of `run_dir` (created if missing) for the duration of the block.
 
+    A folder created here that holds nothing but the lock file at the end is removed, so that
+    a command refused before it wrote anything leaves no folder behind.
+
     Raises:
       RunLocked: another live process holds it.
     """
     run_dir = Path(run_dir)
+    created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / LOCK_FILE, "a+") as lock_file:
         try:
@@ -66,3 +70,6 @@ def hold_run_folder(run_dir: Path) -> Iterator[None]:
             yield
         finally:
             lock_file.truncate(0)
+            if created and run_dir.is_dir() and os.listdir(run_dir) == [LOCK_FILE]:
+                os.unlink(run_dir / LOCK_FILE)
+                os.rmdir(run_dir)

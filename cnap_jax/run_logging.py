@@ -22,6 +22,7 @@ import numpy as np
 import tensorboardX
 
 from cnap_jax.config import TrainConfig
+from cnap_jax.failures import WriteFailed
 
 METRICS_FILE = "metrics.csv"
 TENSORBOARD_DIR = "tensorboard"
@@ -88,7 +89,6 @@ class RunLogger:
         if resumed_from is not None and self._csv_path.exists():
             _truncate_metrics(self._csv_path, resumed_from)
         self._csv_file = self._csv_path.open("a", newline="")
-        self._csv = csv.writer(self._csv_file, lineterminator="\n")
         self._names: list[str] | None = None
         # TensorBoard hides the events of earlier files from purge_step on.
         purge_step = None if resumed_from is None else resumed_from * self.batch_size + 1
@@ -108,23 +108,29 @@ class RunLogger:
           first_update: the update number (1-based) of the first column.
         """
         names = sorted(metrics)
+        rows = io.StringIO()
+        csv_rows = csv.writer(rows, lineterminator="\n")
         if self._names is None:
             self._names = names
             if self._csv_file.tell() == 0:
-                self._csv.writerow(["seed", "update"] + names)
+                csv_rows.writerow(["seed", "update"] + names)
         num_seeds, num_updates = metrics[names[0]].shape
         for offset in range(num_updates):
             update = first_update + offset
             env_steps = update * self.batch_size
             for seed in range(num_seeds):
                 values = [float(metrics[name][seed, offset]) for name in names]
-                self._csv.writerow([seed, update] + values)
+                csv_rows.writerow([seed, update] + values)
                 for name, value in zip(names, values):
                     if np.isfinite(value):  # NaN marks "no episode ended in this update".
                         self._writers[seed].add_scalar(name, value, env_steps)
             if self._wandb is not None:
                 self._wandb.log({name: float(np.nanmean(metrics[name][:, offset])) for name in names}, step=update)
-        self._csv_file.flush()
+        try:
+            self._csv_file.write(rows.getvalue())
+            self._csv_file.flush()
+        except OSError as error:
+            raise WriteFailed(self._csv_path, len(rows.getvalue()), error) from error
         for writer in self._writers:
             writer.flush()
 

@@ -22,7 +22,9 @@ from cnap_jax.checkpointing import (
 )
 from cnap_jax.cli import NonFiniteError, TrainArgs, config_from_args, find_non_finite, main, train_run
 from cnap_jax.config import ENVS, PRESETS, preset
+from cnap_jax.run_lock import LOCK_FILE
 from cnap_jax.runs import abstract_train_state, train_keys
+from cnap_jax.stopping import TIME_LIMIT_EXIT_CODE
 from cnap_jax.train import make_train
 from tiny_runs import (
     NUM_UPDATES,
@@ -36,8 +38,12 @@ from tiny_runs import (
 
 
 def folder_snapshot(path):
-    """Every file under path with its bytes."""
-    return {str(file.relative_to(path)): file.read_bytes() for file in sorted(path.rglob("*")) if file.is_file()}
+    """Every file under path with its bytes, but the lock file that a refused process leaves empty."""
+    return {
+        str(file.relative_to(path)): file.read_bytes()
+        for file in sorted(path.rglob("*"))
+        if file.is_file() and file.name != LOCK_FILE
+    }
 
 
 def largest_data_file(step_dir):
@@ -70,32 +76,48 @@ def test_checkpoints_keep_the_last_k_with_config(tmp_path_factory):
     np.testing.assert_array_equal(checkpoint.state.update, [NUM_UPDATES, NUM_UPDATES])
 
 
-def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path, tmp_path_factory):
+@pytest.mark.parametrize(
+    "signal_number, exit_code",
+    [
+        (signal.SIGKILL, -signal.SIGKILL),
+        (signal.SIGTERM, 128 + signal.SIGTERM),
+        pytest.param(signal.SIGINT, 128 + signal.SIGINT, marks=pytest.mark.slow),  # SIGTERM's path, another exit code.
+    ],
+    ids=["SIGKILL", "SIGTERM", "SIGINT"],
+)
+def test_a_signal_then_resume_equals_uninterrupted_run(tmp_path, tmp_path_factory, signal_number, exit_code):
     reference = reference_run(tmp_path_factory).run_dir
     run_dir = tmp_path / "run"
-    env = xla_cache_env(tmp_path / "xla_cache")
+    env = xla_cache_env(tmp_path_factory.getbasetemp() / "xla_cache")
     log = (tmp_path / "killed.log").open("w")
     process = subprocess.Popen(
         [sys.executable, "-m", "cnap_jax.train", *TINY_ARGS, "--out", str(tmp_path), "--name", "run"],
         env=env, stdout=log, stderr=subprocess.STDOUT,
     )
     deadline = time.monotonic() + 300
-    # Kill as soon as a checkpoint after some training exists (update 0 is saved before any).
+    # Signal as soon as a checkpoint after some training exists (update 0 is saved before any).
     while not [step for step in saved_steps(run_dir) if step > 0]:
         assert process.poll() is None, (tmp_path / "killed.log").read_text()
         assert time.monotonic() < deadline, "no checkpoint within 300 s"
         time.sleep(0.01)
-    process.send_signal(signal.SIGKILL)
-    assert process.wait() == -signal.SIGKILL
-    killed_at = max(saved_steps(run_dir))
-    assert 0 < killed_at < NUM_UPDATES, "the run was not interrupted in the middle"
+    process.send_signal(signal_number)
+    assert process.wait() == exit_code
+    stopped_at = max(saved_steps(run_dir))
+    assert 0 < stopped_at < NUM_UPDATES, "the run was not interrupted in the middle"
+    if signal_number != signal.SIGKILL:
+        last_line = (tmp_path / "killed.log").read_text().splitlines()[-1]
+        assert last_line == (
+            f"stopped by {signal.Signals(signal_number).name} after update {stopped_at} of {NUM_UPDATES}; checkpoint "
+            f"{run_dir / 'checkpoints' / str(stopped_at)} saved. Continue with: python -m cnap_jax.train --resume {run_dir}"
+        )
+        assert not list((run_dir / "checkpoints").glob("*.orbax-checkpoint-tmp*")), "a half-written checkpoint"
 
     resumed = subprocess.run(
         [sys.executable, "-m", "cnap_jax.train", "--resume", str(run_dir)],
         env=env, capture_output=True, text=True, timeout=300,
     )
     assert resumed.returncode == 0, resumed.stderr
-    assert f"resuming {run_dir} from checkpoint " in resumed.stdout
+    assert f"resuming {run_dir} from checkpoint {stopped_at} " in resumed.stdout
 
     assert_trees_equal(final_state(reference), final_state(run_dir))
     assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
@@ -103,7 +125,19 @@ def test_sigkill_then_resume_equals_uninterrupted_run(tmp_path, tmp_path_factory
     assert evaluation(run_dir) == evaluation(reference)
 
 
-def test_corrupt_and_partial_checkpoints_fall_back_and_resume(tmp_path, tmp_path_factory, capsys):
+def test_a_time_limit_stops_with_a_checkpoint_and_the_resumed_run_equals_an_uninterrupted_one(tmp_path, tmp_path_factory, capsys):
+    reference = reference_run(tmp_path_factory).run_dir
+    run_dir = tmp_path / "run"
+    capsys.readouterr()
+    assert main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run", "--time-limit", "0"]) == TIME_LIMIT_EXIT_CODE
+    assert capsys.readouterr().err.splitlines()[-1].startswith(f"stopped by the time limit after update 0 of {NUM_UPDATES}; ")
+    assert saved_steps(run_dir) == [0]
+    assert main(["--resume", str(run_dir)]) == 0
+    assert_trees_equal(final_state(reference), final_state(run_dir))
+    assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
+
+
+def test_corrupt_and_partial_checkpoints_fall_back_and_resume(tmp_path, tmp_path_factory, capfd):
     reference = reference_run(tmp_path_factory).run_dir
     run_dir = tmp_path / "run"
     shutil.copytree(reference, run_dir)
@@ -121,10 +155,10 @@ def test_corrupt_and_partial_checkpoints_fall_back_and_resume(tmp_path, tmp_path
     assert [step for step, _ in checkpoint.rejected] == [newest, second]
     assert "checksum" in checkpoint.rejected[0][1]
 
-    capsys.readouterr()
+    capfd.readouterr()
     assert main(["--resume", str(run_dir)]) == 0
-    errors = capsys.readouterr().err
-    assert f"checkpoint {newest} is unusable" in errors and f"checkpoint {second} is unusable" in errors
+    errors = [line for line in capfd.readouterr().err.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
+    assert [line.split(" (")[0] for line in errors] == [f"warning: checkpoint {newest} is unusable", f"warning: checkpoint {second} is unusable"]
     assert_trees_equal(final_state(reference), final_state(run_dir))
     resumed_at = lambda folder: json.loads((folder / "eval.json").read_text())["resumed_at_update"]  # noqa: E731
     assert (resumed_at(reference), resumed_at(run_dir)) == (0, good)

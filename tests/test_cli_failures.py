@@ -1,0 +1,115 @@
+"""Each expected failure of `python -m cnap_jax.train` ends in one sentence, without a traceback."""
+
+import contextlib
+import os
+import subprocess
+
+import jax
+import pytest
+
+from cnap_jax import cli
+from cnap_jax.failures import describe
+from tiny_runs import TINY_ARGS, final_state, saved_steps
+
+OUT_OF_MEMORY = "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 58341601712 bytes."
+
+
+def error_lines(captured) -> list[str]:
+    """What the command printed to stderr, without the progress bar's lines."""
+    return [line for line in captured.err.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
+
+
+@contextlib.contextmanager
+def mounted_tmpfs(path, options: str):
+    """A small tmpfs mounted at `path` with mount `options` (needs root: skipped otherwise)."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a file system needs root")
+    path.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)]).returncode != 0:
+        pytest.skip("mount is not permitted here")
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=True)
+
+
+def test_a_full_disk_says_so_once_and_the_run_resumes_when_space_is_freed(tmp_path, capfd):
+    with mounted_tmpfs(tmp_path / "disk", "size=600k") as disk:
+        capfd.readouterr()
+        assert cli.main([*TINY_ARGS, "--out", str(disk), "--name", "run"]) == 1
+        lines = error_lines(capfd.readouterr())
+        run_dir = disk / "run"
+        assert len(lines) == 1, lines
+        assert lines[0].startswith(f"error: the disk is full: writing ") and f" to {run_dir / 'checkpoints'} did not complete." in lines[0]
+        assert lines[0].endswith(f"continue with: python -m cnap_jax.train --resume {run_dir}")
+        kept = max(saved_steps(run_dir))
+        subprocess.run(["mount", "-o", "remount,size=50m", str(disk)], check=True)
+        assert cli.main(["--resume", str(run_dir)]) == 0
+        assert f"resuming {run_dir} from checkpoint {kept} " in capfd.readouterr().out
+        assert int(final_state(run_dir).update[0]) == 30
+
+
+def test_a_read_only_out_is_refused_before_anything_runs(tmp_path, capsys):
+    with mounted_tmpfs(tmp_path / "readonly", "ro,size=1m") as readonly:
+        assert cli.main([*TINY_ARGS, "--out", str(readonly / "runs")]) == 2
+    assert capsys.readouterr().err == (
+        f"error: --out {readonly / 'runs'}: {readonly} cannot be written (a read-only file system or no permission); "
+        "choose another --out.\n"
+    )
+
+
+@pytest.mark.parametrize(
+    "arguments, message",
+    [
+        (lambda tmp: ["--out", str(tmp / "file")], lambda tmp: f"error: --out {tmp / 'file'}: {tmp / 'file'} is a file, not a folder; choose another --out.\n"),
+        (lambda tmp: ["--out", str(tmp / "file" / "runs")], lambda tmp: f"error: --out {tmp / 'file' / 'runs'}: {tmp / 'file'} is a file, not a folder; choose another --out.\n"),
+        (lambda tmp: ["--resume", str(tmp / "missing")], lambda tmp: f"error: --resume {tmp / 'missing'}: there is no such folder.\n"),
+        (
+            lambda tmp: ["--agent", "cnap", "--executor", str(tmp)],
+            lambda tmp: "error: agent.executor must be one of erdos_renyi, binary or the directory of a pretrained executor "
+            f"(with its manifest.json); got '{tmp}'.\n",
+        ),
+        (
+            lambda tmp: ["--agent", "cnap", "--transition-coef", "inf"],
+            lambda tmp: "error: agent.transition_coef must be finite and non-negative; got inf.\n",
+        ),
+        (
+            lambda tmp: ["--gnn-steps", "2", "--sampler", "uniform"],
+            lambda tmp: "error: agent.sampler, agent.gnn_steps only apply to the cnap agent; drop them or pass --agent cnap.\n",
+        ),
+    ],
+    ids=["out-is-a-file", "out-under-a-file", "resume-missing", "executor-without-manifest", "infinite-coefficient", "cnap-flags-with-ppo"],
+)
+def test_bad_paths_and_settings_stop_with_one_sentence(tmp_path, capsys, arguments, message):
+    (tmp_path / "file").write_text("")
+    assert cli.main([*TINY_ARGS, *arguments(tmp_path)]) == 2
+    assert capsys.readouterr().err == message(tmp_path)
+
+
+def test_a_rollout_larger_than_the_device_is_refused_before_compiling(tmp_path, capsys):
+    huge = ["--num-envs", "10000000", "--unroll-length", "1000", "--total-steps", str(10**10), "--minibatches", "1"]
+    assert cli.main([*TINY_ARGS, *huge, "--out", str(tmp_path), "--name", "huge"]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: a rollout of these settings needs at least 2.4 TB, more than the ") and error.count("\n") == 1
+    assert error.endswith("; lower --num-envs or --unroll-length (or --seeds).\n")
+    assert not (tmp_path / "huge").exists()
+
+
+def test_out_of_memory_in_xla_is_one_sentence_and_leaves_no_folder(tmp_path, capsys, monkeypatch):
+    def exhausted(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError(OUT_OF_MEMORY)
+
+    monkeypatch.setattr(cli, "make_layout", exhausted)
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 1
+    assert capsys.readouterr().err == (
+        "error: the device ran out of memory (58.3 GB requested); lower --num-envs, --unroll-length or --seeds "
+        "(or --minibatches' minibatch size by raising --minibatches).\n"
+    )
+    assert not (tmp_path / "run").exists(), "a run that never started should not block its name"
+    with pytest.raises(jax.errors.JaxRuntimeError):
+        cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run", "--debug"])
+
+
+def test_unexpected_errors_keep_their_traceback():
+    assert describe(KeyError("seed")) is None
+    assert describe(OSError(30, "Read-only file system", "/runs/x")) == "/runs/x is on a read-only file system; choose a writable --out."
