@@ -273,6 +273,18 @@ def restore_latest(
     directory = (Path(run_dir) / CHECKPOINT_DIR).absolute()
     if not directory.is_dir():
         raise CheckpointError(f"{run_dir} has no {CHECKPOINT_DIR}/ folder; it is not a run folder of cnap_jax.train.")
+    for attempt in range(_LISTING_ATTEMPTS):
+        try:
+            return _restore_newest_usable(directory, abstract_state, requested)
+        except FileNotFoundError:
+            # A live run's rotation removed a step while orbax listed them; list them again.
+            if attempt == _LISTING_ATTEMPTS - 1:
+                raise
+
+
+def _restore_newest_usable(
+    directory: Path, abstract_state: Callable[[TrainConfig], Any], requested: TrainConfig | None
+) -> Checkpoint:
     rejected: list[tuple[int, str]] = []
     with ocp.CheckpointManager(directory, options=_READ_ONLY) as manager:
         for step in sorted(manager.all_steps(), reverse=True):
@@ -281,7 +293,9 @@ def restore_latest(
             except CheckpointError:
                 raise
             except Exception as error:  # noqa: BLE001 - whatever fails to read, the step is unusable.
-                rejected.append((step, f"{type(error).__name__}: {error}"))
+                if (directory / str(step)).exists():
+                    rejected.append((step, f"{type(error).__name__}: {first_line(error)}"))
+                # Else a live run's rotation removed it while it was read: not a fault of the step.
                 continue
             return dataclasses.replace(checkpoint, rejected=tuple(rejected))
     reasons = "".join(f"\n  step {step}: {reason}" for step, reason in rejected)

@@ -11,14 +11,16 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import warnings
 from pathlib import Path
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import orbax.checkpoint as ocp
 
-from cnap_jax.checkpointing import restore_latest
+from cnap_jax.checkpointing import CHECKPOINT_DIR, FINAL_PARAMS_DIR, config_from_json, restore_latest
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import act, record_episode
@@ -59,42 +61,56 @@ def abstract_train_state(config: TrainConfig) -> TrainState:
 
 @dataclasses.dataclass(frozen=True)
 class TrainedRun:
-    """A run folder's configuration and the state of its newest good checkpoint.
-
-    Attributes:
-      run_dir: the run folder.
-      trainer: the run's trainer (its agent, environment and configuration).
-      state: the train state of all seeds, host arrays `[S, ...]`.
-      step: the update the checkpoint was saved after.
-    """
+    """A run folder's configuration and trained policy: of its newest good checkpoint, or of `params/`."""
 
     run_dir: Path
+    """The run folder."""
     trainer: Trainer
-    state: TrainState
+    """The run's trainer (its agent, environment and configuration)."""
+    params: Any
+    """The agent parameters of all seeds, host arrays `[S, ...]`."""
+    obs_stats: Any
+    """The observation statistics of all seeds `[S, ...]`."""
     step: int
+    """The update the parameters were saved after."""
 
     @property
     def config(self) -> TrainConfig:
         return self.trainer.config
 
 
+def _load_final_params(run_dir: Path) -> TrainedRun:
+    """The run from its `params/` and `config.json`, which a finished run keeps when `checkpoints/` is gone."""
+    config = config_from_json(json.loads((run_dir / "config.json").read_text()))
+    abstract = abstract_train_state(config)
+    with ocp.StandardCheckpointer() as reader:
+        saved = reader.restore((run_dir / FINAL_PARAMS_DIR).absolute(), {"params": abstract.params, "obs_stats": abstract.obs_stats})
+    return TrainedRun(run_dir, trainer_for(config), saved["params"], saved["obs_stats"], config.ppo.num_updates)
+
+
 def load_run(run_dir: Path | str) -> TrainedRun:
-    """Restores the newest good checkpoint of a run folder; warns about newer ones that were unusable.
+    """Restores the newest good checkpoint of a run folder, or its final `params/` without `checkpoints/`.
+
+    Newer checkpoints that were unusable are warned about; one that a live run's rotation
+    removes while it is read is passed over silently (see `restore_latest`).
 
     Raises:
-      CheckpointError: the folder has no usable checkpoint.
+      CheckpointError: the folder has neither a usable checkpoint nor `params/`.
     """
     run_dir = Path(run_dir)
+    if not (run_dir / CHECKPOINT_DIR).is_dir() and (run_dir / FINAL_PARAMS_DIR).is_dir():
+        return _load_final_params(run_dir)
     checkpoint = restore_latest(run_dir, abstract_train_state)
     for step, reason in checkpoint.rejected:
         warnings.warn(f"{run_dir}: checkpoint {step} is unusable ({reason}); using {checkpoint.step}.", stacklevel=2)
-    return TrainedRun(run_dir=run_dir, trainer=trainer_for(checkpoint.config), state=checkpoint.state, step=checkpoint.step)
+    state = checkpoint.state
+    return TrainedRun(run_dir, trainer_for(checkpoint.config), state.params, state.obs_stats, checkpoint.step)
 
 
 def record_seed_episode(run: TrainedRun, greedy: bool, seed_index: int = 0) -> tuple[Any, float]:
     """`evaluation.record_episode` for one seed of the run (default: the first), with its evaluation key."""
     config = run.config
-    params, obs_stats = jax.tree.map(lambda leaf: leaf[seed_index], (run.state.params, run.state.obs_stats))
+    params, obs_stats = jax.tree.map(lambda leaf: leaf[seed_index], (run.params, run.obs_stats))
     return record_episode(
         run.trainer.agent, params, obs_stats, eval_keys(config)[seed_index], env=make_env(config.env, 1, config.episode_length),
         config=config, greedy=greedy,
@@ -117,7 +133,7 @@ def load_policy(run_dir: Path | str, seed_index: int = 0, greedy: bool = True) -
     run = load_run(run_dir)
     if not 0 <= seed_index < run.config.num_seeds:
         raise ValueError(f"seed_index must lie in [0, {run.config.num_seeds}); got {seed_index}.")
-    params, obs_stats = jax.tree.map(lambda leaf: leaf[seed_index], (run.state.params, run.state.obs_stats))
+    params, obs_stats = jax.tree.map(lambda leaf: leaf[seed_index], (run.params, run.obs_stats))
     env = run.trainer.env
     config = run.config
 

@@ -1,7 +1,9 @@
 import json
 import os
+import shutil
 import subprocess
 import sys
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -9,11 +11,11 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from cnap_jax import distributions, evaluate
+from cnap_jax import checkpointing, distributions, evaluate
 from cnap_jax.discretization import bins_to_actions
 from cnap_jax.config import AgentConfig, TrainConfig
 from cnap_jax.evaluation import act, format_summaries
-from cnap_jax.runs import load_policy
+from cnap_jax.runs import load_policy, load_run
 from cnap_jax.train import normalize_observations
 from tiny_runs import TINY_ARGS, reference_run, xla_cache_env
 
@@ -172,3 +174,41 @@ def test_summaries_split_a_lanes_run_by_sampler():
     assert first.startswith("manual_gaussian: eval/greedy_return: 1.00 +- 0.00 over 2 episodes x 2 seed(s)")
     assert second.startswith("uniform: eval/greedy_return: 3.00 +- 0.00 over 2 episodes x 2 seed(s)")
     assert format_summaries(TrainConfig(num_seeds=4), "greedy", returns) == [overall]
+
+
+def test_readers_pass_over_a_checkpoint_that_rotation_removes_while_it_is_read(tmp_path, tmp_path_factory, monkeypatch):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run(tmp_path_factory).run_dir, run_dir)
+    newest = max(int(path.name) for path in (run_dir / "checkpoints").iterdir())
+    read = checkpointing._restore_step
+    listed_once = []
+
+    def listing_raced(*args):
+        if not listed_once:
+            listed_once.append(True)
+            raise FileNotFoundError(f"{run_dir}/checkpoints/{newest - 6}")
+        return listing(*args)
+
+    def rotated_while_read(manager, step, *args):
+        if step == newest:
+            shutil.rmtree(run_dir / "checkpoints" / str(step))
+        return read(manager, step, *args)
+
+    listing = checkpointing._restore_newest_usable
+    monkeypatch.setattr(checkpointing, "_restore_newest_usable", listing_raced)
+    monkeypatch.setattr(checkpointing, "_restore_step", rotated_while_read)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # A removed step is not an unusable one.
+        run = load_run(run_dir)
+        load_policy(run_dir)
+    assert run.step == newest - 2
+
+
+def test_evaluate_falls_back_to_the_final_params_without_checkpoints(tmp_path, tmp_path_factory, capsys):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run(tmp_path_factory).run_dir, run_dir)
+    shutil.rmtree(run_dir / "checkpoints")
+    capsys.readouterr()
+    assert evaluate.main([str(run_dir), "--episodes", "5"]) == 0
+    greedy = json.loads((run_dir / "eval.json").read_text())["greedy"]
+    assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes x 2 seed(s)" in capsys.readouterr().out
