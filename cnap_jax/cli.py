@@ -310,6 +310,8 @@ def train_in_chunks(
     return states, elapsed
 
 
+EVAL_FILE = "eval.json"
+"""The final evaluation of a finished run."""
 PROCESSES_FILE = "processes.jsonl"
 """A run folder's record of the training processes that trained it, one JSON line each."""
 
@@ -382,7 +384,7 @@ def train_run(
     close_all((checkpointer.close, logger.close))
 
     _write_atomically(
-        run_dir / "eval.json",
+        run_dir / EVAL_FILE,
         json.dumps(
             {**{mode: summarize(r) for mode, r in returns.items()},
              **({"lanes": {sampler: {mode: summarize(r[seeds]) for mode, r in returns.items()} for sampler, seeds in lanes.items()}}
@@ -492,6 +494,12 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
     resume = None
     if args.resume is not None:
         trainer, run_dir, settings, resume = prepare_resume(args)
+        if resume.step == trainer.config.ppo.num_updates and (run_dir / EVAL_FILE).exists():
+            print(
+                f"{run_dir} has finished all {resume.step} updates and its {EVAL_FILE} is left as it is; evaluate it "
+                f"again with: python -m cnap_jax.evaluate {run_dir} --episodes {trainer.config.eval_episodes}"
+            )
+            return 0
     else:
         trainer, run_dir, settings = prepare_new_run(args, run_dir)
     check_divisible(trainer, make_mesh(args.devices), args.parallel)

@@ -186,6 +186,19 @@ def test_no_usable_checkpoint_stops_and_changes_nothing(tmp_path, tmp_path_facto
     assert folder_snapshot(run_dir) == before
 
 
+def test_resuming_a_finished_run_says_so_and_changes_nothing(tmp_path, tmp_path_factory, capsys):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run(tmp_path_factory).run_dir, run_dir)
+    before = folder_snapshot(run_dir)
+    capsys.readouterr()
+    assert main(["--resume", str(run_dir)]) == 0
+    assert capsys.readouterr().out.endswith(
+        f"{run_dir} has finished all {NUM_UPDATES} updates and its eval.json is left as it is; evaluate it again with: "
+        f"python -m cnap_jax.evaluate {run_dir} --episodes 5\n"
+    )
+    assert folder_snapshot(run_dir) == before
+
+
 def test_resume_with_another_config_stops_and_changes_nothing(tmp_path, tmp_path_factory, capsys):
     run_dir = tmp_path / "run"
     shutil.copytree(reference_run(tmp_path_factory).run_dir, run_dir)
