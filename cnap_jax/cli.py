@@ -25,6 +25,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -44,13 +45,22 @@ from cnap_jax.checkpointing import (
     restore_latest,
     set_aside,
 )
-from cnap_jax.config import ConfigError, TrainConfig, check_agent_overrides, preset, total_steps_rounding, validate
+from cnap_jax.config import (
+    MUJOCO_ENVS,
+    ConfigError,
+    TrainConfig,
+    check_agent_overrides,
+    preset,
+    total_steps_rounding,
+    validate,
+)
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds, format_summaries, summarize
 from cnap_jax.failures import close_all, quiet_library_noise, report
 from cnap_jax.memory_estimate import check_fits
 from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
+from cnap_jax.progress import format_duration, phase
 from cnap_jax.run_lock import LOCK_FILE, RunLocked, hold_run_folder
 from cnap_jax.run_logging import RunLogger, read_metrics
 from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
@@ -58,6 +68,8 @@ from cnap_jax.stopping import StopRequests, TrainingStopped, stop_requests
 from cnap_jax.train import TrainState, Trainer, vmap_seeds
 
 DEFAULT_KEEP_CHECKPOINTS = 3
+PAPER_HUMANOID_CPU_NOTE = "humanoid's 1e6 steps took about 40 min on a 2-core CPU"
+"""What the README measured for `python -m cnap_jax.train --env humanoid` on the CPU."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -233,6 +245,38 @@ def stop_if_requested(stop: StopRequests, next_chunk_seconds: float, states: Tra
     )
 
 
+def compile_chunk(trainer: Trainer, states: TrainState, layout: Layout, chunk: int) -> Callable:
+    """The program that trains all seeds `states` by `chunk` updates, compiled ahead for them.
+
+    It returns the new states, the chunk's metrics `[S, chunk]` and, per parameter leaf, a
+    bool `[S]`: all its values are finite. Compiling it apart lets the progress bar start
+    after compilation, so that its rate and ETA are those of training.
+    """
+
+    @functools.partial(
+        jax.jit, in_shardings=(layout.states,), out_shardings=(layout.states, layout.per_seed, layout.per_seed)
+    )
+    def run_chunk(states: TrainState) -> tuple[TrainState, dict, object]:
+        states, metrics = vmap_seeds(lambda state: trainer.run(state, chunk))(states)
+        # One bool per seed and leaf, fetched with the metrics: no extra transfer inside the loop.
+        params_finite = jax.tree.map(
+            lambda leaf: jnp.isfinite(leaf).reshape(leaf.shape[0], -1).all(axis=1), states.params
+        )
+        return states, metrics, params_finite
+
+    with phase(f"compiling the training program ({chunk} update(s) per chunk)"):
+        return run_chunk.lower(states).compile()
+
+
+def _estimate(config: TrainConfig, chunk: int, chunk_seconds: float, remaining_updates: int) -> str:
+    """The line that follows the first chunk: its speed, and how long the run's training will take at it."""
+    steps_per_second = chunk * config.ppo.batch_size / chunk_seconds
+    return (
+        f"first chunk: {steps_per_second:,.0f} steps/s; training should take about "
+        f"{format_duration(chunk_seconds * remaining_updates / chunk)} on this {jax.devices()[0].device_kind} device"
+    )
+
+
 def train_in_chunks(
     trainer: Trainer,
     states: TrainState,
@@ -263,18 +307,7 @@ def train_in_chunks(
     every = checkpointer.settings.every
     chunk = chunk_size(num_updates, every, start)
 
-    @functools.partial(
-        jax.jit, in_shardings=(layout.states,), out_shardings=(layout.states, layout.per_seed, layout.per_seed)
-    )
-    def run_chunk(states: TrainState) -> tuple[TrainState, dict, object]:
-        states, metrics = vmap_seeds(lambda state: trainer.run(state, chunk))(states)
-        # One bool per seed and leaf, fetched with the metrics: no extra transfer inside the loop.
-        params_finite = jax.tree.map(
-            lambda leaf: jnp.isfinite(leaf).reshape(leaf.shape[0], -1).all(axis=1), states.params
-        )
-        return states, metrics, params_finite
-
-    steps_per_chunk = chunk * config.ppo.batch_size * config.num_seeds
+    run_chunk = compile_chunk(trainer, states, layout, chunk)
     elapsed = chunk_seconds = 0.0
     bar = tqdm.tqdm(
         total=num_updates * config.ppo.batch_size,
@@ -291,6 +324,8 @@ def train_in_chunks(
             metrics, params_finite = jax.device_get((metrics, params_finite))
             chunk_seconds = time.perf_counter() - chunk_start
             elapsed += chunk_seconds
+            if first == start:
+                bar.write(_estimate(config, chunk, chunk_seconds, num_updates - start))
             logger.log_updates(metrics, first + 1)
             problem = find_non_finite(metrics, params_finite, first + 1)
             if problem is not None:
@@ -301,10 +336,7 @@ def train_in_chunks(
             if last % every == 0 or last == num_updates:
                 checkpointer.save(states)
             returns = metrics["train/episode_return"]
-            postfix = {"return": f"{np.nanmean(returns):.2f}" if np.isfinite(returns).any() else "n/a"}
-            if first > start:  # The first chunk's time is mostly compilation.
-                postfix["steps/s"] = f"{steps_per_chunk / chunk_seconds:,.0f}"
-            bar.set_postfix(postfix)
+            bar.set_postfix(episode_return=f"{np.nanmean(returns):.2f}" if np.isfinite(returns).any() else "n/a")
             bar.update(chunk * config.ppo.batch_size)
     stop_if_requested(stop, 0.0, states, checkpointer)
     return states, elapsed
@@ -365,7 +397,8 @@ def train_run(
         with stop_requests(time_limit) as stop:
             if resume is None:
                 init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
-                states = init(keys)
+                with phase("compiling and running the initialization"):
+                    states = jax.block_until_ready(init(keys))
                 checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
             else:
                 states = jax.device_put(resume.state, layout.states)
@@ -373,7 +406,8 @@ def train_run(
 
         eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
         returns = evaluate_seeds(
-            trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config
+            trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config,
+            show_progress=True,
         )
         for mode, mode_returns in returns.items():
             print("\n".join(format_summaries(config, mode, mode_returns)))
@@ -479,6 +513,11 @@ def _print_header(trainer: Trainer, args: TrainArgs) -> None:
         + (f", {args.parallel} parallel" if num_devices > 1 else "")
         + (f" ({rounding})" if (rounding := total_steps_rounding(ppo)) else "")
     )
+    if config.env in MUJOCO_ENVS and ppo.num_envs == 1 and jax.default_backend() == "cpu":
+        print(
+            f"note: {config.env} with one environment at a time (the paper's preset) is a long run on a CPU "
+            f"({PAPER_HUMANOID_CPU_NOTE}); on a GPU, --preset fast trains {preset(config.env, 'fast').ppo.num_envs} environments at once."
+        )
 
 
 def _has_checkpoint(run_dir: Path) -> bool:

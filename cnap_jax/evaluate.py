@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     env = make_env(config.env, args.episodes, config.episode_length)
     keys = eval_keys(config)
     returns = evaluate_seeds(
-        agent, run.params, run.obs_stats, keys, env=env, config=config, modes=(mode,)
+        agent, run.params, run.obs_stats, keys, env=env, config=config, modes=(mode,), show_progress=True
     )[mode]
     print("\n".join(format_summaries(config, mode, returns)))
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import functools
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tqdm
 
 from cnap_jax import distributions
 from cnap_jax.config import TrainConfig
@@ -14,6 +16,7 @@ from cnap_jax.discretization import bins_to_actions
 from cnap_jax.envs import VectorEnv
 from cnap_jax.networks import Agent, Params
 from cnap_jax.normalization import RunningMeanStd
+from cnap_jax.progress import phase
 from cnap_jax.train import normalize_observations, vmap_seeds
 
 
@@ -50,16 +53,21 @@ def evaluate(
     env: VectorEnv,
     config: TrainConfig,
     greedy: bool | jax.Array,
+    on_step: Callable[[np.ndarray], None] | None = None,
 ) -> jax.Array:
     """Undiscounted returns `[env.num_envs]` of the first episode of each env.
 
     Statistics are frozen during evaluation. The scan runs for the time limit, which
-    bounds every episode's length.
+    bounds every episode's length. `on_step`, if given, is called on the host with the index
+    of each step as it is taken (for a progress bar; it changes no result).
     """
     reset_key, run_key = jax.random.split(key)
     policy = functools.partial(act, agent, params, obs_stats, env=env, config=config, greedy=greedy)
 
-    def step(carry, step_key):
+    def step(carry, step_input):
+        step_key, index = step_input
+        if on_step is not None:
+            jax.debug.callback(on_step, index)
         env_state, finished, returns = carry
         env_state = env.step(env_state, policy(env_state.obs, step_key))
         done = env_state.terminated | env_state.truncated
@@ -68,7 +76,8 @@ def evaluate(
 
     env_state = env.reset(reset_key)
     initial = (env_state, jnp.zeros(env.num_envs, bool), jnp.zeros(env.num_envs, jnp.float32))
-    (_, _, returns), _ = jax.lax.scan(step, initial, jax.random.split(run_key, env.episode_length))
+    step_inputs = (jax.random.split(run_key, env.episode_length), jnp.arange(env.episode_length))
+    (_, _, returns), _ = jax.lax.scan(step, initial, step_inputs)
     return returns
 
 
@@ -85,6 +94,7 @@ def evaluate_seeds(
     env: VectorEnv,
     config: TrainConfig,
     modes: tuple[str, ...] = tuple(MODES),
+    show_progress: bool = False,
 ) -> dict[str, np.ndarray]:
     """`evaluate` for every seed and mode in one compiled program.
 
@@ -92,16 +102,32 @@ def evaluate_seeds(
       params, obs_stats: of every seed `[S, ...]`.
       keys: one evaluation key per seed `[S, 2]`; every mode uses the same ones.
       modes: names from `MODES`.
+      show_progress: show the compilation's seconds, then a progress bar over the steps.
 
     Returns:
       mode -> undiscounted returns `[S, E]`.
     """
     greedy = jnp.array([MODES[mode] for mode in modes])
 
-    def all_modes(p, stats, key):
-        return vmap_seeds(lambda g: evaluate(agent, p, stats, key, env=env, config=config, greedy=g))(greedy)
+    def advance(index: np.ndarray) -> None:
+        # Calls arrive per seed and mode, not always in order: the bar follows the furthest.
+        bar.update(max(0, int(np.max(index)) + 1 - bar.n))
 
-    returns = jax.device_get(jax.jit(vmap_seeds(all_modes))(params, obs_stats, keys))
+    def all_modes(p, stats, key):
+        on_step = advance if show_progress else None
+        return vmap_seeds(lambda g: evaluate(agent, p, stats, key, env=env, config=config, greedy=g, on_step=on_step))(greedy)
+
+    program = jax.jit(vmap_seeds(all_modes))
+    if not show_progress:
+        return _by_mode(jax.device_get(program(params, obs_stats, keys)), modes)
+    with phase(f"compiling the evaluation ({env.num_envs} episodes x {keys.shape[0]} seed(s) x {len(modes)} mode(s))"):
+        compiled = program.lower(params, obs_stats, keys).compile()
+    with tqdm.tqdm(total=env.episode_length, unit="step", desc="evaluate") as bar:
+        returns = jax.device_get(compiled(params, obs_stats, keys))
+    return _by_mode(returns, modes)
+
+
+def _by_mode(returns: np.ndarray, modes: tuple[str, ...]) -> dict[str, np.ndarray]:
     return {mode: returns[:, index] for index, mode in enumerate(modes)}
 
 
