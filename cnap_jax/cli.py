@@ -11,6 +11,10 @@ of this process only) and `resumed_at_update` (the update this process started f
 a new run), so a resumed run's `train_seconds` is not mistaken for the whole run's.
 `processes.jsonl` has a line per training process of the run (`resumed_at_update`,
 `device`, `jax`, `started`): a run resumed on other machines says so.
+
+While a process trains into a run folder it holds the folder's lock (`cnap_jax.run_lock`);
+SIGTERM, SIGINT and `--time-limit` stop it with a checkpoint (`cnap_jax.stopping`); and an
+expected failure ends in one sentence instead of a traceback (`cnap_jax.failures`, `--debug`).
 """
 
 from __future__ import annotations
@@ -42,6 +46,7 @@ from cnap_jax.checkpointing import (
     CheckpointSettings,
     RunCheckpointer,
     config_to_json,
+    has_checkpoint,
     restore_latest,
     set_aside,
 )
@@ -56,7 +61,7 @@ from cnap_jax.config import (
 )
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds, format_summaries, summarize
-from cnap_jax.failures import close_all, quiet_library_noise, report
+from cnap_jax.failures import check_writable_folder, close_all, quiet_library_noise, report
 from cnap_jax.memory_estimate import check_fits
 from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
@@ -64,11 +69,11 @@ from cnap_jax.progress import format_duration, phase
 from cnap_jax.run_lock import LOCK_FILE, RunLocked, hold_run_folder
 from cnap_jax.run_logging import RunLogger, read_metrics
 from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
-from cnap_jax.stopping import StopRequests, TrainingStopped, stop_requests
+from cnap_jax.stopping import RESUME_COMMAND, StopRequests, TrainingStopped, stop_if_requested, stop_requests
 from cnap_jax.train import TrainState, Trainer, vmap_seeds
 
 DEFAULT_KEEP_CHECKPOINTS = 3
-PAPER_HUMANOID_CPU_NOTE = "humanoid's 1e6 steps took about 40 min on a 2-core CPU"
+PAPER_HUMANOID_CPU_NOTE = "humanoid's 1e6 steps: about 25 min on a shared 2-core CPU, 2 of them compiling, then the evaluation"
 """What the README measured for `python -m cnap_jax.train --env humanoid` on the CPU."""
 
 
@@ -227,22 +232,6 @@ def find_non_finite(metrics: dict[str, np.ndarray], params_finite: object, first
         last_update = first_update + num_updates - 1
         return f"non-finite parameters {names} after update {last_update} (seed {', '.join(map(str, seeds))})"
     return None
-
-
-def stop_if_requested(stop: StopRequests, next_chunk_seconds: float, states: TrainState, checkpointer: RunCheckpointer) -> None:
-    """Saves `states` and raises `TrainingStopped` if a signal or the time limit asks training to stop."""
-    requested = stop.reason(next_chunk_seconds)
-    if requested is None:
-        return
-    reason, exit_code = requested
-    step = int(np.asarray(jax.device_get(states.update)).flat[0])
-    if checkpointer.latest_step() != step:
-        checkpointer.save(states)
-    raise TrainingStopped(
-        f"stopped by {reason} after update {step} of {checkpointer.config.ppo.num_updates}; checkpoint "
-        f"{checkpointer.step_path(step)} saved. Continue with: {_RESUME} {checkpointer.directory.parent}",
-        exit_code,
-    )
 
 
 def compile_chunk(trainer: Trainer, states: TrainState, layout: Layout, chunk: int) -> Callable:
@@ -520,11 +509,6 @@ def _print_header(trainer: Trainer, args: TrainArgs) -> None:
         )
 
 
-def _has_checkpoint(run_dir: Path) -> bool:
-    directory = run_dir / CHECKPOINT_DIR
-    return directory.is_dir() and any(path.name.isdigit() for path in directory.iterdir())
-
-
 def _train_locked(args: TrainArgs, run_dir: Path) -> int:
     """Prepares, trains and evaluates the run in `run_dir`, whose lock this process holds; returns the exit code.
 
@@ -558,21 +542,10 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
         print(stopped, file=sys.stderr)
         return stopped.exit_code
     except BaseException:
-        if resume is None and not _has_checkpoint(run_dir):
+        if resume is None and not has_checkpoint(run_dir):
             shutil.rmtree(run_dir, ignore_errors=True)
         raise
     return 0
-
-
-def _check_writable_folder(out: Path) -> None:
-    """Raises ConfigError unless `out`, or the nearest folder above it that exists, is a writable folder."""
-    existing = out.absolute()
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        raise ConfigError(f"--out {out}: {existing} is a file, not a folder; choose another --out.")
-    if not os.access(existing, os.W_OK):
-        raise ConfigError(f"--out {out}: {existing} cannot be written (a read-only file system or no permission); choose another --out.")
 
 
 def check_arguments(args: TrainArgs) -> Path:
@@ -589,7 +562,7 @@ def check_arguments(args: TrainArgs) -> Path:
         if not args.resume.is_dir():
             raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
         return args.resume.absolute()
-    _check_writable_folder(args.out)
+    check_writable_folder(args.out)
     return new_run_dir(args)
 
 
@@ -606,12 +579,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {error}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
-            kept = run_dir is not None and _has_checkpoint(run_dir)
-            print("interrupted; " + (f"continue from the newest checkpoint with: {_RESUME} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
+            kept = run_dir is not None and has_checkpoint(run_dir)
+            print("interrupted; " + (f"continue from the newest checkpoint with: {RESUME_COMMAND} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
             return 128 + signal.SIGINT
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
-            hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {_RESUME} {run_dir}"
-            return report(error, args.debug, hint if run_dir is not None and _has_checkpoint(run_dir) else "")
-
-
-_RESUME = "python -m cnap_jax.train --resume"
+            hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {RESUME_COMMAND} {run_dir}"
+            return report(error, args.debug, hint if run_dir is not None and has_checkpoint(run_dir) else "")

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import logging
+import os
 import re
 import sys
 import threading
@@ -19,6 +20,8 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 import jax
+
+from cnap_jax.config import ConfigError
 
 OUT_OF_MEMORY_ADVICE = "lower --num-envs, --unroll-length or --seeds (or --minibatches' minibatch size by raising --minibatches)"
 
@@ -71,6 +74,17 @@ def _os_error_sentence(error: OSError) -> str:
         errno.EISDIR: f"{path} is a folder, not a file.",
     }
     return sentences.get(error.errno, f"{path}: {error.strerror or first_line(error)}.")
+
+
+def check_writable_folder(out: Path) -> None:
+    """Raises ConfigError unless `out`, or the nearest folder above it that exists, is a writable folder."""
+    existing = out.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ConfigError(f"--out {out}: {existing} is a file, not a folder; choose another --out.")
+    if not os.access(existing, os.W_OK):
+        raise ConfigError(f"--out {out}: {existing} cannot be written (a read-only file system or no permission); choose another --out.")
 
 
 def describe(error: BaseException) -> str | None:

@@ -49,4 +49,5 @@ def phase(label: str) -> Iterator[None]:
         done.set()
         if live:
             ticker.join()
-        print(f"\r{label}: {format_duration(time.perf_counter() - start)}", file=sys.stderr, flush=True)
+        ending = "\r" if live else ""
+        print(f"{ending}{label}: {format_duration(time.perf_counter() - start)}", file=sys.stderr, flush=True)

@@ -18,7 +18,12 @@ import signal
 import sys
 import threading
 import time
-from typing import Iterator
+from typing import Any, Iterator
+
+import jax
+import numpy as np
+
+from cnap_jax.checkpointing import RunCheckpointer
 
 TIME_LIMIT_EXIT_CODE = 124
 
@@ -79,3 +84,30 @@ def stop_requests(time_limit: float | None = None) -> Iterator[StopRequests]:
     finally:
         for number, handler in previous.items():
             signal.signal(number, handler)
+
+
+RESUME_COMMAND = "python -m cnap_jax.train --resume"
+"""The command that continues a run, followed by its folder."""
+
+
+def stop_if_requested(stop: StopRequests, next_chunk_seconds: float, states: Any, checkpointer: RunCheckpointer) -> None:
+    """Saves the train states of all seeds `[S, ...]` and raises `TrainingStopped` if `stop` asks for it.
+
+    Args:
+      stop: what may ask training to stop.
+      next_chunk_seconds: how long the next chunk is expected to take (for the time limit).
+      states: the train states after the last chunk.
+      checkpointer: the run's; the states are saved unless they already are.
+    """
+    requested = stop.reason(next_chunk_seconds)
+    if requested is None:
+        return
+    reason, exit_code = requested
+    step = int(np.asarray(jax.device_get(states.update)).flat[0])
+    if checkpointer.latest_step() != step:
+        checkpointer.save(states)
+    raise TrainingStopped(
+        f"stopped by {reason} after update {step} of {checkpointer.config.ppo.num_updates}; checkpoint "
+        f"{checkpointer.step_path(step)} saved. Continue with: {RESUME_COMMAND} {checkpointer.directory.parent}",
+        exit_code,
+    )
