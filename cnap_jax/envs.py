@@ -22,8 +22,10 @@ Typical use:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import io
 import pathlib
 import warnings
 from typing import Any, Callable
@@ -33,8 +35,12 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from brax import envs as brax_envs
-from mujoco import mjx
+
+# MJX prints "Failed to import warp" on import when the optional Warp GPU backend, which this
+# package does not use, is not installed.
+with contextlib.redirect_stdout(io.StringIO()):
+    from brax import envs as brax_envs
+    from mujoco import mjx
 
 _ASSETS = pathlib.Path(__file__).parent / "assets"
 
@@ -136,12 +142,16 @@ class _Core:
             (inner, obs [O], reward [] float32, terminated [] bool).
         action_spec: the actions `step` accepts.
         default_episode_length: the time limit of the reference implementation.
+        clips_actions: `step` accepts any action and clips only what the physics needs, as its
+            reference does (MountainCar charges gymnasium's cost on the raw action); else
+            `VectorEnv` clips actions to `action_spec` first.
     """
 
     reset: Callable[[jax.Array], tuple[Any, jax.Array]]
     step: Callable[[Any, jax.Array], tuple[Any, jax.Array, jax.Array, jax.Array]]
     action_spec: Box
     default_episode_length: int
+    clips_actions: bool = False
 
 
 def _mountaincar_core() -> _Core:
@@ -172,7 +182,7 @@ def _mountaincar_core() -> _Core:
         inner = jnp.stack([position, velocity])
         return inner, inner, reward, terminated
 
-    return _Core(reset, step, Box(low=[-1.0], high=[1.0]), default_episode_length=999)
+    return _Core(reset, step, Box(low=[-1.0], high=[1.0]), default_episode_length=999, clips_actions=True)
 
 
 def _swimmer_core() -> _Core:
@@ -389,7 +399,8 @@ class VectorEnv:
 
         Args:
             state: the current state.
-            action: [B, D] float32; clipped to `action_spec` here.
+            action: [B, D] float32; clipped to `action_spec` here, except by an env that
+                clips what its reference clips itself (MountainCar, whose cost is of the raw action).
 
         Returns:
             The next state. Where an episode ended, `final_obs` holds its last observation,
@@ -397,7 +408,9 @@ class VectorEnv:
             env's `next_inner`/`next_obs`.
         """
         spec = self.action_spec
-        action = jnp.clip(jnp.asarray(action, jnp.float32), spec.low, spec.high)
+        action = jnp.asarray(action, jnp.float32)
+        if not self._core.clips_actions:
+            action = jnp.clip(action, spec.low, spec.high)
         inner, obs, reward, terminated = jax.vmap(self._core.step)(state.inner, action)
         inner, obs, reward, terminated = _strip_weak_types(
             (inner, obs.astype(jnp.float32), reward.astype(jnp.float32), terminated.astype(bool))

@@ -190,6 +190,22 @@ def test_finished_envs_restart_from_the_states_drawn_in_advance():
     assert len(np.unique(np.asarray(refreshed.next_obs[:, 0]))) == 3, "each env draws its own"
 
 
+def test_mountaincar_charges_gymnasiums_cost_for_actions_out_of_range():
+    """gymnasium clips only the force and charges 0.1 a^2 on the raw action; so does the env."""
+    gymnasium = pytest.importorskip("gymnasium")
+    env = envs.make_env("mountaincar", num_envs=1)
+    step = jax.jit(env.step)
+    state = env.reset(jax.random.PRNGKey(1))
+    reference = gymnasium.make("MountainCarContinuous-v0").unwrapped
+    reference.reset(seed=0)
+    reference.state = np.asarray(state.obs[0])
+    for action in np.random.default_rng(1).uniform(-3, 3, size=(50, 1)).astype(np.float32):
+        state = step(state, action[None])
+        expected_obs, expected_reward, _, _, _ = reference.step(action)
+        np.testing.assert_allclose(state.final_obs[0], expected_obs, rtol=0, atol=1e-5)
+        np.testing.assert_allclose(state.reward[0], expected_reward, rtol=1e-6, atol=1e-5)
+
+
 def test_mountaincar_matches_gymnasium_step_by_step():
     """Same start, same actions: same observations, rewards and terminations as gymnasium.
 
@@ -245,7 +261,7 @@ def test_mountaincar_matches_gymnasium_step_by_step():
     assert state.terminated[0] and not state.truncated[0]
 
 
-def test_mountaincar_truncates_at_999_steps_and_clips_actions():
+def test_mountaincar_truncates_at_999_steps_and_charges_the_raw_action():
     num_envs, num_steps = 3, 1000
     env = envs.make_env("mountaincar", num_envs)
     actions = jax.random.uniform(
@@ -272,8 +288,8 @@ def test_mountaincar_truncates_at_999_steps_and_clips_actions():
         states.completed_return[limit - 1], states.reward[:limit].sum(0), rtol=1e-5
     )
     np.testing.assert_array_equal(states.episode_step[limit], 1)
-    # The agent pays for the clipped action: 0.1 * clip(a, -1, 1)^2.
-    expected_reward = -0.1 * np.clip(np.asarray(actions)[..., 0], -1, 1) ** 2
+    # As in gymnasium, the agent pays for the action it sent, though only [-1, 1] of it pushes: 0.1 * a^2.
+    expected_reward = -0.1 * np.asarray(actions)[..., 0] ** 2
     np.testing.assert_allclose(states.reward, expected_reward, rtol=1e-5, atol=1e-7)
 
 
