@@ -13,13 +13,15 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import tyro
 
-from cnap_jax.checkpointing import config_from_json
+from cnap_jax.checkpointing import CheckpointError, config_from_json
+from cnap_jax.failures import first_line
 from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
-from cnap_jax.run_logging import read_metrics
+from cnap_jax.run_logging import METRICS_FILE, read_metrics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +40,14 @@ class PlotArgs:
     """Figure title; default: the runs' environments."""
 
 
+def _read(path: Path, read: Callable[[Path], Any]) -> Any:
+    """`read(path)`, or a ValueError that names the file of a run folder and why it does not read."""
+    try:
+        return read(path)
+    except (OSError, ValueError, KeyError, TypeError, IndexError, CheckpointError) as error:
+        raise ValueError(f"{path} does not read as a run folder's {path.name} ({type(error).__name__}: {first_line(error)}).") from error
+
+
 def curves_from_runs(
     run_dirs: list[Path], labels: list[str] | None = None, metric: str = "train/episode_return"
 ) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[str]]:
@@ -48,16 +58,19 @@ def curves_from_runs(
       sampler of a lanes run apart), and the environment names in order of first appearance.
 
     Raises:
-      ValueError: a run lacks the metric, `labels` does not match `run_dirs`, or runs with one
-        label were trained for different numbers of steps.
+      ValueError: no run folder is given, a run's config.json or metrics.csv does not read
+        (the message names the file), a run lacks the metric, `labels` does not match
+        `run_dirs`, or runs with one label were trained for different numbers of steps.
     """
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"give one label per run folder: {len(labels)} labels for {len(run_dirs)} folders.")
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     envs: list[str] = []
+    if not run_dirs:
+        raise ValueError("give at least one run folder.")
     for index, run_dir in enumerate(run_dirs):
-        config = config_from_json(json.loads((Path(run_dir) / "config.json").read_text()))
-        metrics = read_metrics(run_dir)
+        config = _read(Path(run_dir) / "config.json", lambda path: config_from_json(json.loads(path.read_text())))
+        metrics = _read(Path(run_dir) / METRICS_FILE, lambda path: read_metrics(path.parent))
         if metric not in metrics:
             raise ValueError(f"{run_dir}/metrics.csv has no column {metric!r}.")
         label = labels[index] if labels is not None else paper_label(config.agent.kind, config.agent.executor)
@@ -77,7 +90,7 @@ def curves_from_runs(
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(PlotArgs, args=argv)
+    args = tyro.cli(PlotArgs, args=argv, prog="python -m cnap_jax.plot")
     try:
         curves, envs = curves_from_runs(list(args.run_dirs), list(args.labels) if args.labels else None, args.metric)
     except (OSError, ValueError) as error:

@@ -44,7 +44,7 @@ import tqdm
 import tyro
 
 from cnap_jax.config import ConfigError
-from cnap_jax.executor import Executor, default_executor_root, init_executor, save_executor
+from cnap_jax.executor import Executor, init_executor, save_executor
 from cnap_jax.mdp_graphs import MDPGraph, generate_mdp
 from cnap_jax.value_iteration import bellman_backup, greedy_policy, value_iteration
 
@@ -64,7 +64,7 @@ class PretrainConfig:
     graph: Literal["erdos_renyi", "binary"] = "erdos_renyi"
     """Type of the random training MDPs."""
     out: Path | None = None
-    """Directory for the checkpoint and manifest; None: the package's cnap_jax/executors/<graph>."""
+    """Directory for the checkpoint and manifest; None: ./executors/<graph> (the package's own, cnap_jax/executors/<graph>, only when named)."""
     seed: int = 0
     """Seed of the parameters, the training MDPs and the held-out MDPs."""
     num_states: int = 20
@@ -141,7 +141,7 @@ class PretrainConfig:
     @property
     def out_dir(self) -> Path:
         """Where the executor is written."""
-        return default_executor_root() / self.graph if self.out is None else self.out
+        return Path("executors") / self.graph if self.out is None else self.out
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3, 4, 7))

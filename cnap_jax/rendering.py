@@ -153,16 +153,36 @@ def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
     imageio.mimwrite(path, list(frames), fps=fps, codec="libx264", quality=7)
 
 
-def frame_strip(frames: np.ndarray, count: int = 8) -> np.ndarray:
-    """`count` frames `[L, H, W, 3]` spread evenly over the episode, side by side `[H, W', 3]`."""
-    picked = frames[np.linspace(0, len(frames) - 1, count).round().astype(int)]
+def labelled(frame: np.ndarray, text: str) -> np.ndarray:
+    """`frame` `[H, W, 3]` uint8 with `text` written in its top left corner, on a white box."""
+    height, width = frame.shape[:2]
+    dpi = 100
+    figure = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)
+    canvas = FigureCanvasAgg(figure)
+    figure.figimage(frame, origin="upper")
+    figure.text(0.02, 0.97, text, va="top", fontsize=8, bbox={"facecolor": "white", "alpha": 0.8, "linewidth": 0})
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def frame_strip(frames: np.ndarray, count: int = 8, episode_return: float | None = None) -> np.ndarray:
+    """`count` frames `[L, H, W, 3]` spread evenly over the episode, side by side `[H, W', 3]`.
+
+    Each frame is labelled with its step, so that a car that does not move still shows the
+    episode going on; the last one also with `episode_return`, if given.
+    """
+    steps = np.linspace(0, len(frames) - 1, count).round().astype(int)
+    labels = [f"step {step}" for step in steps]
+    if episode_return is not None:
+        labels[-1] += f", return {episode_return:.1f}"
+    picked = [labelled(frames[step], label) for step, label in zip(steps, labels)]
     # A white gap of 4 pixels tells the frames apart.
-    gap = np.full((picked.shape[1], 4, picked.shape[3]), 255, np.uint8)
+    gap = np.full((frames.shape[1], 4, frames.shape[3]), 255, np.uint8)
     return np.concatenate([part for frame in picked for part in (frame, gap)][:-1], axis=1)
 
 
-def write_frame_strip(frames: np.ndarray, path: Path, count: int = 8) -> np.ndarray:
-    """Writes `frame_strip(frames, count)` as a PNG and returns it."""
-    strip = frame_strip(frames, count)
+def write_frame_strip(frames: np.ndarray, path: Path, count: int = 8, episode_return: float | None = None) -> np.ndarray:
+    """Writes `frame_strip(frames, count, episode_return)` as a PNG and returns it."""
+    strip = frame_strip(frames, count, episode_return)
     matplotlib.image.imsave(path, strip)
     return strip

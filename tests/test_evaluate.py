@@ -11,7 +11,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from cnap_jax import checkpointing, distributions, evaluate
+from cnap_jax import checkpointing, distributions, evaluate, rendering
 from cnap_jax.discretization import bins_to_actions
 from cnap_jax.config import AgentConfig, TrainConfig
 from cnap_jax.evaluation import act, format_summaries
@@ -212,3 +212,25 @@ def test_evaluate_falls_back_to_the_final_params_without_checkpoints(tmp_path, t
     assert evaluate.main([str(run_dir), "--episodes", "5"]) == 0
     greedy = json.loads((run_dir / "eval.json").read_text())["greedy"]
     assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes x 2 seed(s)" in capsys.readouterr().out
+
+
+def test_frame_strips_label_each_frame_with_its_step_and_the_last_with_the_return():
+    still = rendering.mountaincar_frames(np.full(20, -0.5), 320, 240)  # A car that does not move.
+    strip = rendering.frame_strip(still, episode_return=-3.0)
+    assert strip.shape == (240, 8 * 320 + 7 * 4, 3)
+    frames = [strip[:, i * 324 : i * 324 + 320] for i in range(8)]
+    assert all(not np.array_equal(frames[i], frames[i + 1]) for i in range(7)), "the labels tell the frames apart"
+    assert np.array_equal(frames[0][60:], still[0][60:]), "the label stays in the top corner"
+
+
+def test_evaluate_warns_about_a_corrupt_checkpoint_in_one_line(tmp_path, tmp_path_factory, capfd):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run(tmp_path_factory).run_dir, run_dir)
+    newest = max(int(path.name) for path in (run_dir / "checkpoints").iterdir())
+    (run_dir / "checkpoints" / str(newest) / "meta" / "metadata").write_text('{"update": ')
+    capfd.readouterr()
+    assert evaluate.main([str(run_dir), "--episodes", "1"]) == 0
+    captured = capfd.readouterr()
+    problems = [line for line in captured.err.replace("\r", "\n").splitlines() if line.startswith(("warning", "error", "Traceback"))]
+    assert problems == [f"warning: {run_dir}: checkpoint {newest} is unusable (JSONDecodeError: Expecting value: line 1 column 12 (char 11)); using {newest - 2}."]
+    assert f"checkpoint {newest - 2} of " in captured.out

@@ -52,3 +52,15 @@ def test_a_lanes_run_draws_one_curve_per_sampler(tmp_path):
     # Seeds 0, 1 plan with the first sampler and 2, 3 with the second; the two runs pool.
     np.testing.assert_array_equal(curves["CNAP uniform"][1], [[21, 22], [31, 32], [21, 22], [31, 32]])
     np.testing.assert_array_equal(curves["CNAP manual_gaussian"][0], [2048, 4096])
+
+
+def test_plot_names_a_file_that_does_not_read_and_refuses_no_runs(tmp_path_factory, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(reference_run(tmp_path_factory).run_dir, broken)
+    (broken / "config.json").write_text("{not json")
+    out = tmp_path / "curves.png"
+    assert plot.main([str(broken), "--out", str(out)]) == 2
+    assert capsys.readouterr().err.startswith(f"error: {broken / 'config.json'} does not read as a run folder's config.json (JSONDecodeError: ")
+    assert plot.main(["--out", str(out)]) == 2
+    assert capsys.readouterr().err == "error: give at least one run folder.\n"
+    assert not out.exists()
