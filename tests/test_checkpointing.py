@@ -31,6 +31,7 @@ from tiny_runs import (
     TINY_ARGS,
     assert_trees_equal,
     final_state,
+    problem_lines,
     reference_run,
     saved_steps,
     xla_cache_env,
@@ -157,7 +158,7 @@ def test_corrupt_and_partial_checkpoints_fall_back_and_resume(tmp_path, tmp_path
 
     capfd.readouterr()
     assert main(["--resume", str(run_dir)]) == 0
-    errors = [line for line in capfd.readouterr().err.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
+    errors = problem_lines(capfd.readouterr().err)
     assert [line.split(" (")[0] for line in errors] == [f"warning: checkpoint {newest} is unusable", f"warning: checkpoint {second} is unusable"]
     assert_trees_equal(final_state(reference), final_state(run_dir))
     resumed_at = lambda folder: json.loads((folder / "eval.json").read_text())["resumed_at_update"]  # noqa: E731

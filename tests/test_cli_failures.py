@@ -9,14 +9,9 @@ import pytest
 
 from cnap_jax import cli
 from cnap_jax.failures import describe
-from tiny_runs import TINY_ARGS, final_state, saved_steps
+from tiny_runs import TINY_ARGS, final_state, problem_lines, saved_steps
 
 OUT_OF_MEMORY = "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 58341601712 bytes."
-
-
-def error_lines(captured) -> list[str]:
-    """What the command printed to stderr, without the progress bar's lines."""
-    return [line for line in captured.err.replace("\r", "\n").splitlines() if line and not line.startswith("train:")]
 
 
 @contextlib.contextmanager
@@ -37,10 +32,10 @@ def test_a_full_disk_says_so_once_and_the_run_resumes_when_space_is_freed(tmp_pa
     with mounted_tmpfs(tmp_path / "disk", "size=600k") as disk:
         capfd.readouterr()
         assert cli.main([*TINY_ARGS, "--out", str(disk), "--name", "run"]) == 1
-        lines = error_lines(capfd.readouterr())
+        lines = problem_lines(capfd.readouterr().err)
         run_dir = disk / "run"
         assert len(lines) == 1, lines
-        assert lines[0].startswith(f"error: the disk is full: writing ") and f" to {run_dir / 'checkpoints'} did not complete." in lines[0]
+        assert lines[0].startswith("error: the disk is full: writing ") and f" to {run_dir / 'checkpoints'} did not complete." in lines[0]
         assert lines[0].endswith(f"continue with: python -m cnap_jax.train --resume {run_dir}")
         kept = max(saved_steps(run_dir))
         subprocess.run(["mount", "-o", "remount,size=50m", str(disk)], check=True)

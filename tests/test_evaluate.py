@@ -17,7 +17,7 @@ from cnap_jax.config import AgentConfig, TrainConfig
 from cnap_jax.evaluation import act, format_summaries
 from cnap_jax.runs import load_policy, load_run
 from cnap_jax.train import normalize_observations
-from tiny_runs import TINY_ARGS, reference_run, xla_cache_env
+from tiny_runs import TINY_ARGS, problem_lines, reference_run, xla_cache_env
 
 
 def raw_observations(count: int) -> jax.Array:
@@ -231,6 +231,5 @@ def test_evaluate_warns_about_a_corrupt_checkpoint_in_one_line(tmp_path, tmp_pat
     capfd.readouterr()
     assert evaluate.main([str(run_dir), "--episodes", "1"]) == 0
     captured = capfd.readouterr()
-    problems = [line for line in captured.err.replace("\r", "\n").splitlines() if line.startswith(("warning", "error", "Traceback"))]
-    assert problems == [f"warning: {run_dir}: checkpoint {newest} is unusable (JSONDecodeError: Expecting value: line 1 column 12 (char 11)); using {newest - 2}."]
+    assert problem_lines(captured.err) == [f"warning: {run_dir}: checkpoint {newest} is unusable (JSONDecodeError: Expecting value: line 1 column 12 (char 11)); using {newest - 2}."]
     assert f"checkpoint {newest - 2} of " in captured.out

@@ -99,3 +99,9 @@ def write_run(run_dir: Path, config: TrainConfig, evaluation: dict, updates: int
             for seed in range(config.num_seeds):
                 writer.writerow([seed, update, 2048 * update, 10 * seed + update])
     (run_dir / "eval.json").write_text(json.dumps({**evaluation, "device": "test card"}))
+
+
+def problem_lines(stderr: str) -> list[str]:
+    """The errors, warnings and tracebacks in what a command printed to stderr, not its progress lines."""
+    lines = stderr.replace("\r", "\n").splitlines()
+    return [line for line in lines if line.startswith(("error", "warning", "Traceback", "ERROR", "WARNING"))]
