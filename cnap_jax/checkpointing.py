@@ -302,10 +302,10 @@ def _restore_newest_usable(
     raise CheckpointError(f"no usable checkpoint in {directory}{reasons or ' (it is empty)'}")
 
 
-def has_checkpoint(run_dir: Path) -> bool:
-    """Whether the run folder holds a complete checkpoint (orbax renames a step into place when it is)."""
+def has_checkpoint(run_dir: Path, after: int = -1) -> bool:
+    """Whether the run folder holds a complete checkpoint of an update past `after` (orbax renames a step into place when it is)."""
     directory = Path(run_dir) / CHECKPOINT_DIR
-    return directory.is_dir() and any(path.name.isdigit() for path in directory.iterdir())
+    return directory.is_dir() and any(path.name.isdigit() and int(path.name) > after for path in directory.iterdir())
 
 
 def set_aside(run_dir: Path, steps: list[int]) -> list[Path]:

@@ -512,7 +512,8 @@ def _print_header(trainer: Trainer, args: TrainArgs) -> None:
 def _train_locked(args: TrainArgs, run_dir: Path) -> int:
     """Prepares, trains and evaluates the run in `run_dir`, whose lock this process holds; returns the exit code.
 
-    A new run that fails before its first checkpoint is removed, so that its name can be used again.
+    A new run that fails before it has checkpointed any training (an out-of-memory compilation,
+    say) is removed, so that its name can be used again with other settings.
     """
     resume = None
     if args.resume is not None:
@@ -542,7 +543,7 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
         print(stopped, file=sys.stderr)
         return stopped.exit_code
     except BaseException:
-        if resume is None and not has_checkpoint(run_dir):
+        if resume is None and not has_checkpoint(run_dir, after=0):
             shutil.rmtree(run_dir, ignore_errors=True)
         raise
     return 0

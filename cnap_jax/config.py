@@ -270,7 +270,7 @@ def total_steps_rounding(ppo: PPOConfig) -> str | None:
     if ppo.total_steps % ppo.batch_size == 0:
         return None
     return (
-        f"total_steps {ppo.total_steps:,} rounded down to {ppo.num_updates} whole rollouts of "
+        f"total_steps {ppo.total_steps:,} rounded down to {ppo.num_updates * ppo.batch_size:,}: whole rollouts of "
         f"{ppo.num_envs} envs x {ppo.unroll_length} steps"
     )
 

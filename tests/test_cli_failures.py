@@ -90,16 +90,17 @@ def test_a_rollout_larger_than_the_device_is_refused_before_compiling(tmp_path, 
     assert not (tmp_path / "huge").exists()
 
 
-def test_out_of_memory_in_xla_is_one_sentence_and_leaves_no_folder(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("failing", ["make_layout", "compile_chunk"], ids=["before-initialization", "compiling-the-chunk"])
+def test_out_of_memory_in_xla_is_one_sentence_and_leaves_no_folder(tmp_path, capsys, monkeypatch, failing):
     def exhausted(*args, **kwargs):
         raise jax.errors.JaxRuntimeError(OUT_OF_MEMORY)
 
-    monkeypatch.setattr(cli, "make_layout", exhausted)
+    monkeypatch.setattr(cli, failing, exhausted)
     assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 1
-    assert capsys.readouterr().err == (
+    assert problem_lines(capsys.readouterr().err) == [
         "error: the device ran out of memory (58.3 GB requested); lower --num-envs, --unroll-length or --seeds "
-        "(or --minibatches' minibatch size by raising --minibatches).\n"
-    )
+        "(or --minibatches' minibatch size by raising --minibatches)."
+    ]
     assert not (tmp_path / "run").exists(), "a run that never started should not block its name"
     with pytest.raises(jax.errors.JaxRuntimeError):
         cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run", "--debug"])
