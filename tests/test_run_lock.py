@@ -6,6 +6,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -56,3 +57,18 @@ def test_the_lock_of_a_killed_process_is_taken_over_with_a_warning(held_folder, 
     with hold_run_folder(run_dir):  # Released cleanly: no warning this time.
         pass
     assert capsys.readouterr().err == ""
+
+
+@pytest.mark.slow  # Two training processes starting up: about 30 s on the 2-core CPU.
+def test_two_training_commands_on_one_folder_the_second_stops_at_once(tmp_path):
+    command = [sys.executable, "-m", "cnap_jax.train", *TINY_ARGS, "--out", str(tmp_path), "--name", "twin"]
+    first = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    lock = tmp_path / "twin" / LOCK_FILE
+    while not (lock.exists() and lock.read_text()):
+        assert first.poll() is None, "the first process ended before it locked its folder"
+        time.sleep(0.05)
+    second = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    first.send_signal(signal.SIGTERM)
+    first.wait()
+    assert second.returncode == 2
+    assert second.stderr.splitlines()[-1].startswith(f"error: {tmp_path / 'twin'} is in use by process {first.pid} on ")
