@@ -19,6 +19,7 @@ expected failure ends in one sentence instead of a traceback (`cnap_jax.failures
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
@@ -278,8 +279,8 @@ def train_in_chunks(
 
     Between chunks it logs the chunk's metrics, checks losses, gradients and parameters
     for NaN and inf, reports return and steps/s, and checkpoints every
-    `checkpointer.settings.every` updates and after the last. Before each chunk, and after
-    the last, it stops if `stop` asks it to (see `stop_if_requested`).
+    `checkpointer.settings.every` updates and after the last. Before compiling, before each
+    chunk and after the last, it stops if `stop` asks it to (see `stop_if_requested`).
 
     Returns:
       The final states and the wall time of the chunks.
@@ -296,6 +297,7 @@ def train_in_chunks(
     every = checkpointer.settings.every
     chunk = chunk_size(num_updates, every, start)
 
+    stop_if_requested(stop, 0.0, states, checkpointer)  # Before a compilation that may take minutes.
     run_chunk = compile_chunk(trainer, states, layout, chunk)
     elapsed = chunk_seconds = 0.0
     bar = tqdm.tqdm(
@@ -574,7 +576,8 @@ def main(argv: list[str] | None = None) -> int:
     with quiet_library_noise(args.debug):
         try:
             run_dir = check_arguments(args)
-            with hold_run_folder(run_dir):
+            # The processes of a multi-host run share the folder: the first holds it for all.
+            with hold_run_folder(run_dir) if jax.process_index() == 0 else contextlib.nullcontext():
                 return _train_locked(args, run_dir)
         except (ConfigError, CheckpointError, RunLocked) as error:
             print(f"error: {error}", file=sys.stderr)
