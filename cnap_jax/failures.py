@@ -66,10 +66,10 @@ def _os_error_sentence(error: OSError) -> str:
     path = error.filename or "a file"
     sentences = {
         errno.ENOSPC: f"the disk is full: writing {path} failed; free some space and run the command again.",
-        errno.EROFS: f"{path} is on a read-only file system; choose a writable --out.",
-        errno.EACCES: f"no permission to write {path}; choose a writable --out.",
-        errno.EPERM: f"no permission to write {path}; choose a writable --out.",
-        errno.ENOTDIR: f"{path}: a part of this path is a file, not a folder; choose another --out.",
+        errno.EROFS: f"{path} is on a read-only file system; choose a writable place for it.",
+        errno.EACCES: f"no permission to write {path}; choose a writable place for it.",
+        errno.EPERM: f"no permission to write {path}; choose a writable place for it.",
+        errno.ENOTDIR: f"{path}: a part of this path is a file, not a folder.",
         errno.ENOENT: f"{path} does not exist.",
         errno.EISDIR: f"{path} is a folder, not a file.",
     }

@@ -108,4 +108,4 @@ def test_out_of_memory_in_xla_is_one_sentence_and_leaves_no_folder(tmp_path, cap
 
 def test_unexpected_errors_keep_their_traceback():
     assert describe(KeyError("seed")) is None
-    assert describe(OSError(30, "Read-only file system", "/runs/x")) == "/runs/x is on a read-only file system; choose a writable --out."
+    assert describe(OSError(30, "Read-only file system", "/runs/x")) == "/runs/x is on a read-only file system; choose a writable place for it."

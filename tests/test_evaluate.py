@@ -233,3 +233,10 @@ def test_evaluate_warns_about_a_corrupt_checkpoint_in_one_line(tmp_path, tmp_pat
     captured = capfd.readouterr()
     assert problem_lines(captured.err) == [f"warning: {run_dir}: checkpoint {newest} is unusable (JSONDecodeError: Expecting value: line 1 column 12 (char 11)); using {newest - 2}."]
     assert f"checkpoint {newest - 2} of " in captured.out
+
+
+def test_evaluate_says_in_one_sentence_that_its_frames_cannot_be_written(tmp_path_factory, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    strip = tmp_path / "file" / "frames.png"
+    assert evaluate.main([str(reference_run(tmp_path_factory).run_dir), "--episodes", "1", "--frames", str(strip)]) == 1
+    assert problem_lines(capsys.readouterr().err) == [f"error: {strip}: a part of this path is a file, not a folder."]
