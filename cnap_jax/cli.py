@@ -11,18 +11,26 @@ of this process only) and `resumed_at_update` (the update this process started f
 a new run), so a resumed run's `train_seconds` is not mistaken for the whole run's.
 `processes.jsonl` has a line per training process of the run (`resumed_at_update`,
 `device`, `jax`, `started`): a run resumed on other machines says so.
+
+While a process trains into a run folder it holds the folder's lock (`cnap_jax.run_lock`);
+SIGTERM, SIGINT and `--time-limit` stop it with a checkpoint (`cnap_jax.stopping`); and an
+expected failure ends in one sentence instead of a traceback (`cnap_jax.failures`, `--debug`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import json
 import math
 import os
+import shutil
+import signal
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -33,24 +41,41 @@ import tyro
 
 from cnap_jax.checkpointing import (
     CHECKPOINT_DIR,
+    FINAL_PARAMS_DIR,
     Checkpoint,
     CheckpointError,
     CheckpointSettings,
     RunCheckpointer,
     config_to_json,
+    has_checkpoint,
     restore_latest,
     set_aside,
 )
-from cnap_jax.config import ConfigError, TrainConfig, preset, validate
+from cnap_jax.config import (
+    MUJOCO_ENVS,
+    ConfigError,
+    TrainConfig,
+    check_agent_overrides,
+    preset,
+    total_steps_rounding,
+    validate,
+)
 from cnap_jax.envs import make_env
 from cnap_jax.evaluation import evaluate_seeds, format_summaries, summarize
+from cnap_jax.failures import check_writable_folder, close_all, quiet_library_noise, report
+from cnap_jax.memory_estimate import check_fits
 from cnap_jax.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
 from cnap_jax.plotting import curves_by_sampler, paper_label, plot_learning_curves
+from cnap_jax.progress import format_duration, phase
+from cnap_jax.run_lock import LOCK_FILE, RunLocked, hold_run_folder
 from cnap_jax.run_logging import RunLogger, read_metrics
 from cnap_jax.runs import abstract_train_state, eval_keys, train_keys, trainer_for
+from cnap_jax.stopping import RESUME_COMMAND, StopRequests, TrainingStopped, stop_if_requested, stop_requests
 from cnap_jax.train import TrainState, Trainer, vmap_seeds
 
 DEFAULT_KEEP_CHECKPOINTS = 3
+PAPER_HUMANOID_CPU_NOTE = "humanoid's 1e6 steps: about 25 min on a shared 2-core CPU, 2 of them compiling, then the evaluation"
+"""What the README measured for `python -m cnap_jax.train --env humanoid` on the CPU."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +140,10 @@ class TrainArgs:
     """Also log to Weights & Biases (needs pip install wandb)."""
     wandb_project: str = "cnap_jax"
     """Weights & Biases project for --wandb."""
+    debug: bool = False
+    """Show the full traceback of a failure instead of its one-sentence description."""
+    time_limit: float | None = None
+    """Seconds this process may train for: before a chunk that would pass it, save a checkpoint and exit with 124 (continue with --resume)."""
 
 
 class NonFiniteError(RuntimeError):
@@ -147,6 +176,7 @@ def config_from_args(args: TrainArgs) -> TrainConfig:
         "pretrain_episodes": args.pretrain_episodes,
     }
     given = lambda overrides: {k: v for k, v in overrides.items() if v is not None}  # noqa: E731
+    check_agent_overrides(args.agent, [name for name in given(agent_overrides) if name != "kind"])
     config = dataclasses.replace(
         config,
         ppo=dataclasses.replace(config.ppo, **given(ppo_overrides)),
@@ -205,31 +235,13 @@ def find_non_finite(metrics: dict[str, np.ndarray], params_finite: object, first
     return None
 
 
-def train_in_chunks(
-    trainer: Trainer,
-    states: TrainState,
-    checkpointer: RunCheckpointer,
-    logger: RunLogger,
-    layout: Layout,
-) -> tuple[TrainState, float]:
-    """Trains all seeds from their current update to the end in jitted chunks, laid out by `layout`.
+def compile_chunk(trainer: Trainer, states: TrainState, layout: Layout, chunk: int) -> Callable:
+    """The program that trains all seeds `states` by `chunk` updates, compiled ahead for them.
 
-    Between chunks it logs the chunk's metrics, checks losses, gradients and parameters
-    for NaN and inf, reports return and steps/s, and checkpoints every
-    `checkpointer.settings.every` updates and after the last.
-
-    Returns:
-      The final states and the wall time of the chunks.
-
-    Raises:
-      NonFiniteError: a chunk produced a non-finite loss, gradient or parameter; nothing of
-        it was checkpointed.
+    It returns the new states, the chunk's metrics `[S, chunk]` and, per parameter leaf, a
+    bool `[S]`: all its values are finite. Compiling it apart lets the progress bar start
+    after compilation, so that its rate and ETA are those of training.
     """
-    config = trainer.config
-    num_updates = config.ppo.num_updates
-    start = int(np.asarray(states.update).flat[0])
-    every = checkpointer.settings.every
-    chunk = chunk_size(num_updates, every, start)
 
     @functools.partial(
         jax.jit, in_shardings=(layout.states,), out_shardings=(layout.states, layout.per_seed, layout.per_seed)
@@ -242,8 +254,52 @@ def train_in_chunks(
         )
         return states, metrics, params_finite
 
-    steps_per_chunk = chunk * config.ppo.batch_size * config.num_seeds
-    elapsed = 0.0
+    with phase(f"compiling the training program ({chunk} update(s) per chunk)"):
+        return run_chunk.lower(states).compile()
+
+
+def _estimate(config: TrainConfig, chunk: int, chunk_seconds: float, remaining_updates: int) -> str:
+    """The line that follows the first chunk: its speed, and how long the run's training will take at it."""
+    steps_per_second = chunk * config.ppo.batch_size / chunk_seconds
+    return (
+        f"first chunk: {steps_per_second:,.0f} steps/s; training should take about "
+        f"{format_duration(chunk_seconds * remaining_updates / chunk)} on this {jax.devices()[0].device_kind} device"
+    )
+
+
+def train_in_chunks(
+    trainer: Trainer,
+    states: TrainState,
+    checkpointer: RunCheckpointer,
+    logger: RunLogger,
+    layout: Layout,
+    stop: StopRequests | None = None,
+) -> tuple[TrainState, float]:
+    """Trains all seeds from their current update to the end in jitted chunks, laid out by `layout`.
+
+    Between chunks it logs the chunk's metrics, checks losses, gradients and parameters
+    for NaN and inf, reports return and steps/s, and checkpoints every
+    `checkpointer.settings.every` updates and after the last. Before compiling, before each
+    chunk and after the last, it stops if `stop` asks it to (see `stop_if_requested`).
+
+    Returns:
+      The final states and the wall time of the chunks.
+
+    Raises:
+      NonFiniteError: a chunk produced a non-finite loss, gradient or parameter; nothing of
+        it was checkpointed.
+      TrainingStopped: `stop` asked training to stop; the states were checkpointed.
+    """
+    stop = stop or StopRequests()
+    config = trainer.config
+    num_updates = config.ppo.num_updates
+    start = int(np.asarray(states.update).flat[0])
+    every = checkpointer.settings.every
+    chunk = chunk_size(num_updates, every, start)
+
+    stop_if_requested(stop, 0.0, states, checkpointer)  # Before a compilation that may take minutes.
+    run_chunk = compile_chunk(trainer, states, layout, chunk)
+    elapsed = chunk_seconds = 0.0
     bar = tqdm.tqdm(
         total=num_updates * config.ppo.batch_size,
         initial=start * config.ppo.batch_size,
@@ -253,11 +309,14 @@ def train_in_chunks(
     )
     with bar:
         for first in range(start, num_updates, chunk):
+            stop_if_requested(stop, chunk_seconds, states, checkpointer)
             chunk_start = time.perf_counter()
             states, metrics, params_finite = run_chunk(states)
             metrics, params_finite = jax.device_get((metrics, params_finite))
             chunk_seconds = time.perf_counter() - chunk_start
             elapsed += chunk_seconds
+            if first == start:
+                bar.write(_estimate(config, chunk, chunk_seconds, num_updates - start))
             logger.log_updates(metrics, first + 1)
             problem = find_non_finite(metrics, params_finite, first + 1)
             if problem is not None:
@@ -268,14 +327,14 @@ def train_in_chunks(
             if last % every == 0 or last == num_updates:
                 checkpointer.save(states)
             returns = metrics["train/episode_return"]
-            postfix = {"return": f"{np.nanmean(returns):.2f}" if np.isfinite(returns).any() else "n/a"}
-            if first > start:  # The first chunk's time is mostly compilation.
-                postfix["steps/s"] = f"{steps_per_chunk / chunk_seconds:,.0f}"
-            bar.set_postfix(postfix)
+            bar.set_postfix(episode_return=f"{np.nanmean(returns):.2f}" if np.isfinite(returns).any() else "n/a")
             bar.update(chunk * config.ppo.batch_size)
+    stop_if_requested(stop, 0.0, states, checkpointer)
     return states, elapsed
 
 
+EVAL_FILE = "eval.json"
+"""The final evaluation of a finished run."""
 PROCESSES_FILE = "processes.jsonl"
 """A run folder's record of the training processes that trained it, one JSON line each."""
 
@@ -288,6 +347,7 @@ def train_run(
     wandb_project: str | None = None,
     devices: int = 1,
     parallel: str = "data",
+    time_limit: float | None = None,
 ) -> tuple[TrainState, dict[str, np.ndarray]]:
     """Trains a new run in `run_dir`, or continues `resume`, then evaluates it and writes the run folder.
 
@@ -299,6 +359,7 @@ def train_run(
       wandb_project: also log to this Weights & Biases project.
       devices: devices to train on (0: all).
       parallel: 'data' or 'seeds', see `cnap_jax.parallel`.
+      time_limit: seconds training may take from here; see `cnap_jax.stopping`.
 
     Returns:
       The final train states of all seeds `[S, ...]`, and the evaluation returns `[S, E]` of
@@ -306,6 +367,7 @@ def train_run(
 
     Raises:
       NonFiniteError: the NaN guard stopped training.
+      TrainingStopped: SIGTERM, SIGINT or the time limit stopped training after a checkpoint.
     """
     config = trainer.config
     lanes = config.seeds_by_sampler()  # Reported apart.
@@ -323,27 +385,31 @@ def train_run(
     checkpointer = RunCheckpointer(run_dir, config, settings)
     logger = RunLogger(run_dir, config, None if resume is None else resume.step, wandb_project)
     try:
-        if resume is None:
-            init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
-            states = init(keys)
-            checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
-        else:
-            states = jax.device_put(resume.state, layout.states)
-        states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger, layout)
+        with stop_requests(time_limit) as stop:
+            if resume is None:
+                init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
+                with phase("compiling and running the initialization"):
+                    states = jax.block_until_ready(init(keys))
+                checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
+            else:
+                states = jax.device_put(resume.state, layout.states)
+            states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger, layout, stop)
 
         eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
         returns = evaluate_seeds(
-            trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config
+            trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config,
+            show_progress=True,
         )
         for mode, mode_returns in returns.items():
             print("\n".join(format_summaries(config, mode, mode_returns)))
         logger.log_eval(returns, config.ppo.num_updates)
-    finally:
-        checkpointer.close()
-        logger.close()
+    except BaseException as error:
+        close_all((checkpointer.close, logger.close), error)
+        raise
+    close_all((checkpointer.close, logger.close))
 
     _write_atomically(
-        run_dir / "eval.json",
+        run_dir / EVAL_FILE,
         json.dumps(
             {**{mode: summarize(r) for mode, r in returns.items()},
              **({"lanes": {sampler: {mode: summarize(r[seeds]) for mode, r in returns.items()} for sampler, seeds in lanes.items()}}
@@ -362,7 +428,7 @@ def train_run(
     )
     plot_learning_curves(curves, run_dir / "learning_curve.png", title=config.env)
     with ocp.StandardCheckpointer() as exporter:
-        exporter.save(run_dir / "params", {"params": states.params, "obs_stats": states.obs_stats}, force=True)
+        exporter.save(run_dir / FINAL_PARAMS_DIR, {"params": states.params, "obs_stats": states.obs_stats}, force=True)
     print(f"trained in {train_seconds:.1f} s; run folder: {run_dir}")
     return states, returns
 
@@ -378,14 +444,29 @@ def _write_atomically(path: Path, text: str) -> None:
     os.replace(temporary, path)
 
 
-def prepare_new_run(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings]:
+def new_run_dir(args: TrainArgs) -> Path:
+    """The folder a new run of `args` trains into: `--out/--name`, by default `ENV-AGENT-TIMESTAMP`.
+
+    Raises:
+      ConfigError: the settings are invalid (checked first, so that no folder is made for them).
+    """
+    config = config_from_args(args)
+    name = args.name or f"{config.env}-{config.agent.kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return (args.out / name).absolute()
+
+
+def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Trainer, Path, CheckpointSettings]:
+    """The trainer, run folder (default: `new_run_dir(args)`) and checkpoint settings of a new run.
+
+    Raises:
+      CheckpointError: the run folder holds something already (its lock file aside).
+    """
     config = config_from_args(args)
     trainer = trainer_for(config)
-    name = args.name or f"{config.env}-{config.agent.kind}-{time.strftime('%Y%m%d-%H%M%S')}"
-    run_dir = (args.out / name).absolute()
+    run_dir = run_dir or new_run_dir(args)
     if (run_dir / CHECKPOINT_DIR).exists():
         raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
-    if run_dir.exists() and any(run_dir.iterdir()):
+    if run_dir.exists() and any(path.name != LOCK_FILE for path in run_dir.iterdir()):
         raise CheckpointError(f"{run_dir} exists and is not empty; choose another --name or --out.")
     settings = CheckpointSettings(
         every=args.checkpoint_every or chunk_size(config.ppo.num_updates),
@@ -412,22 +493,7 @@ def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, 
     return trainer_for(config), run_dir, settings, checkpoint
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = tyro.cli(TrainArgs, args=argv)
-    initialize_distributed()
-    try:
-        for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
-            if value is not None and value < 1:
-                raise ConfigError(f"{flag} must be positive; got {value}.")
-        resume = None
-        if args.resume is not None:
-            trainer, run_dir, settings, resume = prepare_resume(args)
-        else:
-            trainer, run_dir, settings = prepare_new_run(args)
-        check_divisible(trainer, make_mesh(args.devices), args.parallel)
-    except (ConfigError, CheckpointError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+def _print_header(trainer: Trainer, args: TrainArgs) -> None:
     config = trainer.config
     ppo = config.ppo
     num_devices = args.devices or jax.device_count()
@@ -436,14 +502,90 @@ def main(argv: list[str] | None = None) -> int:
         f"{ppo.num_envs} envs x {ppo.unroll_length} steps ({ppo.num_updates * ppo.batch_size:,} steps), "
         f"{config.agent.num_bins} bins, {num_devices} {jax.devices()[0].platform} device(s)"
         + (f", {args.parallel} parallel" if num_devices > 1 else "")
+        + (f" ({rounding})" if (rounding := total_steps_rounding(ppo)) else "")
     )
+    if config.env in MUJOCO_ENVS and ppo.num_envs == 1 and jax.default_backend() == "cpu":
+        print(
+            f"note: {config.env} with one environment at a time (the paper's preset) is a long run on a CPU "
+            f"({PAPER_HUMANOID_CPU_NOTE}); on a GPU, --preset fast trains {preset(config.env, 'fast').ppo.num_envs} environments at once."
+        )
+
+
+def _train_locked(args: TrainArgs, run_dir: Path) -> int:
+    """Prepares, trains and evaluates the run in `run_dir`, whose lock this process holds; returns the exit code.
+
+    A new run that fails before it has checkpointed any training (an out-of-memory compilation,
+    say) is removed, so that its name can be used again with other settings.
+    """
+    resume = None
+    if args.resume is not None:
+        trainer, run_dir, settings, resume = prepare_resume(args)
+        if resume.step == trainer.config.ppo.num_updates and (run_dir / EVAL_FILE).exists():
+            print(
+                f"{run_dir} has finished all {resume.step} updates and its {EVAL_FILE} is left as it is; evaluate it "
+                f"again with: python -m cnap_jax.evaluate {run_dir} --episodes {trainer.config.eval_episodes}"
+            )
+            return 0
+    else:
+        trainer, run_dir, settings = prepare_new_run(args, run_dir)
+    check_divisible(trainer, make_mesh(args.devices), args.parallel)
+    check_fits(trainer, args.devices or jax.device_count())
+    _print_header(trainer, args)
     if resume is not None:
-        print(f"resuming {run_dir} from checkpoint {resume.step} of {ppo.num_updates} updates")
+        print(f"resuming {run_dir} from checkpoint {resume.step} of {trainer.config.ppo.num_updates} updates")
     try:
         train_run(
-            trainer, run_dir, settings, resume, args.wandb_project if args.wandb else None, args.devices, args.parallel
+            trainer, run_dir, settings, resume, args.wandb_project if args.wandb else None, args.devices, args.parallel,
+            args.time_limit,
         )
     except NonFiniteError as error:
         print(f"error: {error}", file=sys.stderr)
         return 3
+    except TrainingStopped as stopped:
+        print(stopped, file=sys.stderr)
+        return stopped.exit_code
+    except BaseException:
+        if resume is None and not has_checkpoint(run_dir, after=0):
+            shutil.rmtree(run_dir, ignore_errors=True)
+        raise
     return 0
+
+
+def check_arguments(args: TrainArgs) -> Path:
+    """Checks what needs neither a trainer nor a compilation; returns the run folder to lock.
+
+    Raises:
+      ConfigError: a flag is invalid, or --out cannot hold a run folder.
+      CheckpointError: --resume names no folder.
+    """
+    for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{flag} must be positive; got {value}.")
+    if args.resume is not None:
+        if not args.resume.is_dir():
+            raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
+        return args.resume.absolute()
+    check_writable_folder(args.out)
+    return new_run_dir(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(TrainArgs, args=argv, prog="python -m cnap_jax.train")
+    initialize_distributed()
+    run_dir = args.resume
+    with quiet_library_noise(args.debug):
+        try:
+            run_dir = check_arguments(args)
+            # The processes of a multi-host run share the folder: the first holds it for all.
+            with hold_run_folder(run_dir) if jax.process_index() == 0 else contextlib.nullcontext():
+                return _train_locked(args, run_dir)
+        except (ConfigError, CheckpointError, RunLocked) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            kept = run_dir is not None and has_checkpoint(run_dir)
+            print("interrupted; " + (f"continue from the newest checkpoint with: {RESUME_COMMAND} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
+            return 128 + signal.SIGINT
+        except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
+            hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {RESUME_COMMAND} {run_dir}"
+            return report(error, args.debug, hint if run_dir is not None and has_checkpoint(run_dir) else "")

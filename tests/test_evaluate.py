@@ -1,7 +1,9 @@
 import json
 import os
+import shutil
 import subprocess
 import sys
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -9,13 +11,13 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from cnap_jax import distributions, evaluate
+from cnap_jax import checkpointing, distributions, evaluate, rendering
 from cnap_jax.discretization import bins_to_actions
 from cnap_jax.config import AgentConfig, TrainConfig
 from cnap_jax.evaluation import act, format_summaries
-from cnap_jax.runs import load_policy
+from cnap_jax.runs import load_policy, load_run
 from cnap_jax.train import normalize_observations
-from tiny_runs import TINY_ARGS, reference_run, xla_cache_env
+from tiny_runs import TINY_ARGS, problem_lines, reference_run, xla_cache_env
 
 
 def raw_observations(count: int) -> jax.Array:
@@ -172,3 +174,69 @@ def test_summaries_split_a_lanes_run_by_sampler():
     assert first.startswith("manual_gaussian: eval/greedy_return: 1.00 +- 0.00 over 2 episodes x 2 seed(s)")
     assert second.startswith("uniform: eval/greedy_return: 3.00 +- 0.00 over 2 episodes x 2 seed(s)")
     assert format_summaries(TrainConfig(num_seeds=4), "greedy", returns) == [overall]
+
+
+def test_readers_pass_over_a_checkpoint_that_rotation_removes_while_it_is_read(tmp_path, tmp_path_factory, monkeypatch):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run(tmp_path_factory).run_dir, run_dir)
+    newest = max(int(path.name) for path in (run_dir / "checkpoints").iterdir())
+    read = checkpointing._restore_step
+    listed_once = []
+
+    def listing_raced(*args):
+        if not listed_once:
+            listed_once.append(True)
+            raise FileNotFoundError(f"{run_dir}/checkpoints/{newest - 6}")
+        return listing(*args)
+
+    def rotated_while_read(manager, step, *args):
+        if step == newest:
+            shutil.rmtree(run_dir / "checkpoints" / str(step))
+        return read(manager, step, *args)
+
+    listing = checkpointing._restore_newest_usable
+    monkeypatch.setattr(checkpointing, "_restore_newest_usable", listing_raced)
+    monkeypatch.setattr(checkpointing, "_restore_step", rotated_while_read)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # A removed step is not an unusable one.
+        run = load_run(run_dir)
+        load_policy(run_dir)
+    assert run.step == newest - 2
+
+
+def test_evaluate_falls_back_to_the_final_params_without_checkpoints(tmp_path, tmp_path_factory, capsys):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run(tmp_path_factory).run_dir, run_dir)
+    shutil.rmtree(run_dir / "checkpoints")
+    capsys.readouterr()
+    assert evaluate.main([str(run_dir), "--episodes", "5"]) == 0
+    greedy = json.loads((run_dir / "eval.json").read_text())["greedy"]
+    assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes x 2 seed(s)" in capsys.readouterr().out
+
+
+def test_frame_strips_label_each_frame_with_its_step_and_the_last_with_the_return():
+    still = rendering.mountaincar_frames(np.full(20, -0.5), 320, 240)  # A car that does not move.
+    strip = rendering.frame_strip(still, episode_return=-3.0)
+    assert strip.shape == (240, 8 * 320 + 7 * 4, 3)
+    frames = [strip[:, i * 324 : i * 324 + 320] for i in range(8)]
+    assert all(not np.array_equal(frames[i], frames[i + 1]) for i in range(7)), "the labels tell the frames apart"
+    assert np.array_equal(frames[0][60:], still[0][60:]), "the label stays in the top corner"
+
+
+def test_evaluate_warns_about_a_corrupt_checkpoint_in_one_line(tmp_path, tmp_path_factory, capfd):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run(tmp_path_factory).run_dir, run_dir)
+    newest = max(int(path.name) for path in (run_dir / "checkpoints").iterdir())
+    (run_dir / "checkpoints" / str(newest) / "meta" / "metadata").write_text('{"update": ')
+    capfd.readouterr()
+    assert evaluate.main([str(run_dir), "--episodes", "1"]) == 0
+    captured = capfd.readouterr()
+    assert problem_lines(captured.err) == [f"warning: {run_dir}: checkpoint {newest} is unusable (JSONDecodeError: Expecting value: line 1 column 12 (char 11)); using {newest - 2}."]
+    assert f"checkpoint {newest - 2} of " in captured.out
+
+
+def test_evaluate_says_in_one_sentence_that_its_frames_cannot_be_written(tmp_path_factory, tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    strip = tmp_path / "file" / "frames.png"
+    assert evaluate.main([str(reference_run(tmp_path_factory).run_dir), "--episodes", "1", "--frames", str(strip)]) == 1
+    assert problem_lines(capsys.readouterr().err) == [f"error: {strip}: a part of this path is a file, not a folder."]
