@@ -16,12 +16,14 @@ first and falls back to older ones, reporting why each newer one was rejected.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import logging
 import math
 import shutil
 import time
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,15 +32,28 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
+from cnap_jax.failures import WriteFailed, first_line
 from cnap_jax.gnn_executor.processor import params_sha256
 
 CHECKPOINT_DIR = "checkpoints"
+FINAL_PARAMS_DIR = "params"
+"""Where a finished run keeps its final parameters and observation statistics (without optimizer state)."""
 SET_ASIDE_DIR = "rejected_checkpoints"
 """Where `set_aside` moves rejected steps, so that nothing written is deleted."""
 
 
 # save_interval_steps and create are set to what read_only implies, which orbax would warn about.
 _READ_ONLY = ocp.CheckpointManagerOptions(read_only=True, save_interval_steps=0, create=False)
+
+
+class _ReadOnlyNotice(logging.Filter):
+    """Drops orbax's warning that a manager opened with `_READ_ONLY` is read only: it is, on purpose."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Given directory is read only")
+
+
+logging.getLogger("absl").addFilter(_ReadOnlyNotice())
 
 
 class CheckpointError(RuntimeError):
@@ -150,13 +165,26 @@ class RunCheckpointer:
         self._manager = ocp.CheckpointManager(
             self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=settings.keep, create=True)
         )
+        self._state_bytes = 0
+
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Reports a failed write, this one's or an earlier one's that orbax finished in the background, as `WriteFailed`."""
+        try:
+            yield
+        except Exception as error:  # noqa: BLE001 - orbax and tensorstore raise many kinds.
+            raise WriteFailed(self.directory, self._state_bytes, error) from error
 
     def save(self, state: Any) -> int:
         """Starts writing `state` (all seeds, `[S, ...]`) as the step of its update counter; returns the step.
 
         The state is copied to the host here, so training may go on while orbax writes it.
+
+        Raises:
+          WriteFailed: this write, or the one before it, failed (a full disk, for example).
         """
         host_state = jax.device_get(state)
+        self._state_bytes = sum(np.asarray(leaf).nbytes for leaf in jax.tree.leaves(host_state))
         step = int(np.asarray(host_state.update).flat[0])  # Seeds train in lockstep.
         meta = {
             "update": step,
@@ -166,10 +194,11 @@ class RunCheckpointer:
             "jax_version": jax.__version__,
             "saved_at": time.strftime("%Y-%m-%d %H:%M:%S"),
         }
-        self._manager.save(
-            step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(_fill_empty(host_state)), meta=ocp.args.JsonSave(meta)),
-        )
+        with self._writing():
+            self._manager.save(
+                step,
+                args=ocp.args.Composite(state=ocp.args.StandardSave(_fill_empty(host_state)), meta=ocp.args.JsonSave(meta)),
+            )
         return step
 
     def latest_step(self) -> int | None:
@@ -180,9 +209,16 @@ class RunCheckpointer:
         return self.directory / str(step)
 
     def close(self) -> None:
-        """Waits for pending writes to finish."""
-        self._manager.wait_until_finished()
-        self._manager.close()
+        """Waits for pending writes to finish.
+
+        Raises:
+          WriteFailed: one of them failed.
+        """
+        try:
+            with self._writing():
+                self._manager.wait_until_finished()
+        finally:
+            self._manager.close()
 
 
 def _restore_step(
@@ -211,6 +247,10 @@ def _restore_step(
     return Checkpoint(step=step, state=state, config=config, settings=settings, rejected=())
 
 
+_LISTING_ATTEMPTS = 5
+"""How often `restore_latest` lists a run's steps again when a live run removes one while orbax lists them."""
+
+
 def restore_latest(
     run_dir: Path,
     abstract_state: Callable[[TrainConfig], Any],
@@ -234,6 +274,18 @@ def restore_latest(
     directory = (Path(run_dir) / CHECKPOINT_DIR).absolute()
     if not directory.is_dir():
         raise CheckpointError(f"{run_dir} has no {CHECKPOINT_DIR}/ folder; it is not a run folder of cnap_jax.train.")
+    for attempt in range(_LISTING_ATTEMPTS):
+        try:
+            return _restore_newest_usable(directory, abstract_state, requested)
+        except FileNotFoundError:
+            # A live run's rotation removed a step while orbax listed them; list them again.
+            if attempt == _LISTING_ATTEMPTS - 1:
+                raise
+
+
+def _restore_newest_usable(
+    directory: Path, abstract_state: Callable[[TrainConfig], Any], requested: TrainConfig | None
+) -> Checkpoint:
     rejected: list[tuple[int, str]] = []
     with ocp.CheckpointManager(directory, options=_READ_ONLY) as manager:
         for step in sorted(manager.all_steps(), reverse=True):
@@ -242,11 +294,19 @@ def restore_latest(
             except CheckpointError:
                 raise
             except Exception as error:  # noqa: BLE001 - whatever fails to read, the step is unusable.
-                rejected.append((step, f"{type(error).__name__}: {error}"))
+                if (directory / str(step)).exists():
+                    rejected.append((step, f"{type(error).__name__}: {first_line(error)}"))
+                # Else a live run's rotation removed it while it was read: not a fault of the step.
                 continue
             return dataclasses.replace(checkpoint, rejected=tuple(rejected))
     reasons = "".join(f"\n  step {step}: {reason}" for step, reason in rejected)
     raise CheckpointError(f"no usable checkpoint in {directory}{reasons or ' (it is empty)'}")
+
+
+def has_checkpoint(run_dir: Path, after: int = -1) -> bool:
+    """Whether the run folder holds a complete checkpoint of an update past `after` (orbax renames a step into place when it is)."""
+    directory = Path(run_dir) / CHECKPOINT_DIR
+    return directory.is_dir() and any(path.name.isdigit() and int(path.name) > after for path in directory.iterdir())
 
 
 def set_aside(run_dir: Path, steps: list[int]) -> list[Path]:
