@@ -21,22 +21,13 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import functools
-import json
-import math
-import os
 import shutil
 import signal
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
-import numpy as np
-import orbax.checkpoint as ocp
-import tqdm
 import tyro
 
 from cnap_jax.config import (
@@ -48,32 +39,24 @@ from cnap_jax.config import (
     total_steps_rounding,
     validate,
 )
-from cnap_jax.envs import make_env
-from cnap_jax.failures import check_writable_folder, close_all, quiet_library_noise, report
-from cnap_jax.progress import format_duration, phase
-from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
-from cnap_jax.runs.episodes import evaluate_seeds, format_summaries, summarize
-from cnap_jax.runs.run_folder import abstract_train_state, eval_keys, train_keys, trainer_for
+from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
+from cnap_jax.runs.run_folder import abstract_train_state, trainer_for
 from cnap_jax.runs.run_lock import LOCK_FILE, RunLocked, hold_run_folder
+from cnap_jax.runs.training_run import EVAL_FILE, train_run
 from cnap_jax.training.checkpoints import (
     CHECKPOINT_DIR,
-    FINAL_PARAMS_DIR,
     Checkpoint,
     CheckpointError,
     CheckpointSettings,
-    RunCheckpointer,
-    config_to_json,
     has_checkpoint,
     restore_latest,
     set_aside,
 )
+from cnap_jax.training.chunked import NonFiniteError, chunk_size
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.memory_estimate import check_fits
-from cnap_jax.training.metrics_log import RunLogger, read_metrics
-from cnap_jax.training.parallel import Layout, check_divisible, initialize_distributed, make_layout, make_mesh
-from cnap_jax.training.records import TrainState
-from cnap_jax.training.seeds import vmap_seeds
-from cnap_jax.training.stopping import RESUME_COMMAND, StopRequests, TrainingStopped, stop_if_requested, stop_requests
+from cnap_jax.training.parallel import check_divisible, initialize_distributed, make_mesh
+from cnap_jax.training.stopping import RESUME_COMMAND, TrainingStopped
 
 DEFAULT_KEEP_CHECKPOINTS = 3
 PAPER_HUMANOID_CPU_NOTE = "humanoid's 1e6 steps: about 25 min on a shared 2-core CPU, 2 of them compiling, then the evaluation"
@@ -148,10 +131,6 @@ class TrainArgs:
     """Seconds this process may train for: before a chunk that would pass it, save a checkpoint and exit with 124 (continue with --resume)."""
 
 
-class NonFiniteError(RuntimeError):
-    """A loss, gradient or parameter became NaN or infinite; the message names the update and the quantity."""
-
-
 def config_from_args(args: TrainArgs) -> TrainConfig:
     """The preset for `args.env`, with the command line's overrides applied."""
     if args.env is None:
@@ -190,260 +169,6 @@ def config_from_args(args: TrainArgs) -> TrainConfig:
     )
     validate(config)
     return config
-
-
-def chunk_size(num_updates: int, checkpoint_every: int | None = None, start: int = 0, target_chunks: int = 20) -> int:
-    """Updates per jitted chunk: the largest that gives about `target_chunks` reports and ends on every checkpoint.
-
-    It divides `num_updates`, `checkpoint_every` and the update `start` a resumed run
-    continues from, so that every chunk has the same length and one compilation serves all.
-    """
-    wanted = max(1, num_updates // target_chunks)
-    common = math.gcd(num_updates, checkpoint_every or 0, start)
-    return max(d for d in range(1, wanted + 1) if common % d == 0)
-
-
-def find_non_finite(metrics: dict[str, np.ndarray], params_finite: object, first_update: int) -> str | None:
-    """Names the first non-finite loss term, gradient norm or parameter of a chunk, if any.
-
-    Args:
-      metrics: name -> `[S, C]` values of the chunk's updates; `loss/...` entries are
-        checked (`loss/grad_norm` is the gradients' global norm). `train/episode_return` is
-        NaN by design when no episode ended, so `train/...` is not.
-      params_finite: the parameter tree with one bool `[S]` per leaf: all its values finite.
-      first_update: the update number of the chunk's first column.
-
-    Returns:
-      A sentence naming the update, the quantities and the seeds; None if all is finite.
-    """
-    loss_names = sorted(name for name in metrics if name.startswith("loss/"))
-    num_updates = metrics[loss_names[0]].shape[1]
-    for offset in range(num_updates):
-        bad = {name: np.flatnonzero(~np.isfinite(metrics[name][:, offset])) for name in loss_names}
-        bad = {name: seeds for name, seeds in bad.items() if seeds.size}
-        if bad:
-            seeds = sorted(set(np.concatenate(list(bad.values())).tolist()))
-            return f"non-finite {', '.join(bad)} at update {first_update + offset} (seed {', '.join(map(str, seeds))})"
-    bad_leaves = [
-        (jax.tree_util.keystr(path), np.flatnonzero(~finite))
-        for path, finite in jax.tree_util.tree_leaves_with_path(params_finite)
-        if not finite.all()
-    ]
-    if bad_leaves:
-        names = ", ".join(path for path, _ in bad_leaves)
-        seeds = sorted(set(np.concatenate([seeds for _, seeds in bad_leaves]).tolist()))
-        last_update = first_update + num_updates - 1
-        return f"non-finite parameters {names} after update {last_update} (seed {', '.join(map(str, seeds))})"
-    return None
-
-
-def compile_chunk(trainer: Trainer, states: TrainState, layout: Layout, chunk: int) -> Callable:
-    """The program that trains all seeds `states` by `chunk` updates, compiled ahead for them.
-
-    It returns the new states, the chunk's metrics `[S, chunk]` and, per parameter leaf, a
-    bool `[S]`: all its values are finite. Compiling it apart lets the progress bar start
-    after compilation, so that its rate and ETA are those of training.
-    """
-
-    @functools.partial(
-        jax.jit, in_shardings=(layout.states,), out_shardings=(layout.states, layout.per_seed, layout.per_seed)
-    )
-    def run_chunk(states: TrainState) -> tuple[TrainState, dict, object]:
-        states, metrics = vmap_seeds(lambda state: trainer.run(state, chunk))(states)
-        # One bool per seed and leaf, fetched with the metrics: no extra transfer inside the loop.
-        params_finite = jax.tree.map(
-            lambda leaf: jnp.isfinite(leaf).reshape(leaf.shape[0], -1).all(axis=1), states.params
-        )
-        return states, metrics, params_finite
-
-    with phase(f"compiling the training program ({chunk} update(s) per chunk)"):
-        return run_chunk.lower(states).compile()
-
-
-def _estimate(config: TrainConfig, chunk: int, chunk_seconds: float, remaining_updates: int) -> str:
-    """The line that follows the first chunk: its speed, and how long the run's training will take at it."""
-    steps_per_second = chunk * config.ppo.batch_size / chunk_seconds
-    return (
-        f"first chunk: {steps_per_second:,.0f} steps/s; training should take about "
-        f"{format_duration(chunk_seconds * remaining_updates / chunk)} on this {jax.devices()[0].device_kind} device"
-    )
-
-
-def train_in_chunks(
-    trainer: Trainer,
-    states: TrainState,
-    checkpointer: RunCheckpointer,
-    logger: RunLogger,
-    layout: Layout,
-    stop: StopRequests | None = None,
-) -> tuple[TrainState, float]:
-    """Trains all seeds from their current update to the end in jitted chunks, laid out by `layout`.
-
-    Between chunks it logs the chunk's metrics, checks losses, gradients and parameters
-    for NaN and inf, reports return and steps/s, and checkpoints every
-    `checkpointer.settings.every` updates and after the last. Before compiling, before each
-    chunk and after the last, it stops if `stop` asks it to (see `stop_if_requested`).
-
-    Returns:
-      The final states and the wall time of the chunks.
-
-    Raises:
-      NonFiniteError: a chunk produced a non-finite loss, gradient or parameter; nothing of
-        it was checkpointed.
-      TrainingStopped: `stop` asked training to stop; the states were checkpointed.
-    """
-    stop = stop or StopRequests()
-    config = trainer.config
-    num_updates = config.ppo.num_updates
-    start = int(np.asarray(states.update).flat[0])
-    every = checkpointer.settings.every
-    chunk = chunk_size(num_updates, every, start)
-
-    stop_if_requested(stop, 0.0, states, checkpointer)  # Before a compilation that may take minutes.
-    run_chunk = compile_chunk(trainer, states, layout, chunk)
-    elapsed = chunk_seconds = 0.0
-    bar = tqdm.tqdm(
-        total=num_updates * config.ppo.batch_size,
-        initial=start * config.ppo.batch_size,
-        unit="step",
-        unit_scale=True,
-        desc="train",
-    )
-    with bar:
-        for first in range(start, num_updates, chunk):
-            stop_if_requested(stop, chunk_seconds, states, checkpointer)
-            chunk_start = time.perf_counter()
-            states, metrics, params_finite = run_chunk(states)
-            metrics, params_finite = jax.device_get((metrics, params_finite))
-            chunk_seconds = time.perf_counter() - chunk_start
-            elapsed += chunk_seconds
-            if first == start:
-                bar.write(_estimate(config, chunk, chunk_seconds, num_updates - start))
-            logger.log_updates(metrics, first + 1)
-            problem = find_non_finite(metrics, params_finite, first + 1)
-            if problem is not None:
-                last_good = checkpointer.latest_step()
-                kept = f"checkpoint {checkpointer.step_path(last_good)}" if last_good is not None else "no checkpoint"
-                raise NonFiniteError(f"{problem}; training stopped. The last good {kept} is left in place.")
-            last = first + chunk
-            if last % every == 0 or last == num_updates:
-                checkpointer.save(states)
-            returns = metrics["train/episode_return"]
-            bar.set_postfix(episode_return=f"{np.nanmean(returns):.2f}" if np.isfinite(returns).any() else "n/a")
-            bar.update(chunk * config.ppo.batch_size)
-    stop_if_requested(stop, 0.0, states, checkpointer)
-    return states, elapsed
-
-
-EVAL_FILE = "eval.json"
-"""The final evaluation of a finished run."""
-PROCESSES_FILE = "processes.jsonl"
-"""A run folder's record of the training processes that trained it, one JSON line each."""
-
-
-def train_run(
-    trainer: Trainer,
-    run_dir: Path,
-    settings: CheckpointSettings,
-    resume: Checkpoint | None = None,
-    wandb_project: str | None = None,
-    devices: int = 1,
-    parallel: str = "data",
-    time_limit: float | None = None,
-) -> tuple[TrainState, dict[str, np.ndarray]]:
-    """Trains a new run in `run_dir`, or continues `resume`, then evaluates it and writes the run folder.
-
-    Args:
-      trainer: the run's trainer.
-      run_dir: the run folder; created if missing.
-      settings: checkpoint cadence and retention.
-      resume: the checkpoint to continue from (of this run folder and configuration).
-      wandb_project: also log to this Weights & Biases project.
-      devices: devices to train on (0: all).
-      parallel: 'data' or 'seeds', see `cnap_jax.training.parallel`.
-      time_limit: seconds training may take from here; see `cnap_jax.training.stopping`.
-
-    Returns:
-      The final train states of all seeds `[S, ...]`, and the evaluation returns `[S, E]` of
-      each mode, "greedy" and "sampled".
-
-    Raises:
-      NonFiniteError: the NaN guard stopped training.
-      TrainingStopped: SIGTERM, SIGINT or the time limit stopped training after a checkpoint.
-    """
-    config = trainer.config
-    lanes = config.seeds_by_sampler()  # Reported apart.
-    run_dir = Path(run_dir).absolute()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if resume is None:
-        _write_atomically(run_dir / "config.json", json.dumps(config_to_json(config), indent=2))
-    with (run_dir / PROCESSES_FILE).open("a") as processes:
-        processes.write(json.dumps({
-            "resumed_at_update": 0 if resume is None else resume.step, **_machine(),
-            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        }) + "\n")
-    keys = train_keys(config)
-    layout = make_layout(trainer, keys, make_mesh(devices), parallel)
-    checkpointer = RunCheckpointer(run_dir, config, settings)
-    logger = RunLogger(run_dir, config, None if resume is None else resume.step, wandb_project)
-    try:
-        with stop_requests(time_limit) as stop:
-            if resume is None:
-                init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
-                with phase("compiling and running the initialization"):
-                    states = jax.block_until_ready(init(keys))
-                checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
-            else:
-                states = jax.device_put(resume.state, layout.states)
-            states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger, layout, stop)
-
-        eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
-        returns = evaluate_seeds(
-            trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config,
-            show_progress=True,
-        )
-        for mode, mode_returns in returns.items():
-            print("\n".join(format_summaries(config, mode, mode_returns)))
-        logger.log_eval(returns, config.ppo.num_updates)
-    except BaseException as error:
-        close_all((checkpointer.close, logger.close), error)
-        raise
-    close_all((checkpointer.close, logger.close))
-
-    _write_atomically(
-        run_dir / EVAL_FILE,
-        json.dumps(
-            {**{mode: summarize(r) for mode, r in returns.items()},
-             **({"lanes": {sampler: {mode: summarize(r[seeds]) for mode, r in returns.items()} for sampler, seeds in lanes.items()}}
-                if lanes else {}),
-             "train_seconds": train_seconds, "resumed_at_update": 0 if resume is None else resume.step,
-             **_machine()},
-            indent=2,
-        ),
-    )
-    metrics = read_metrics(run_dir)
-    curves = curves_by_sampler(
-        paper_label(config.agent.kind, config.agent.executor),
-        metrics["train/env_steps"][0],
-        metrics["train/episode_return"],
-        lanes,
-    )
-    plot_learning_curves(curves, run_dir / "learning_curve.png", title=config.env)
-    with ocp.StandardCheckpointer() as exporter:
-        exporter.save(run_dir / FINAL_PARAMS_DIR, {"params": states.params, "obs_stats": states.obs_stats}, force=True)
-    print(f"trained in {train_seconds:.1f} s; run folder: {run_dir}")
-    return states, returns
-
-
-def _machine() -> dict[str, str]:
-    """What this process trains with, as eval.json and processes.jsonl record it."""
-    return {"jax": jax.__version__, "device": jax.devices()[0].device_kind}
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
 
 
 def new_run_dir(args: TrainArgs) -> Path:

@@ -246,7 +246,7 @@ def card_of_run(run_dir: Path, evaluation: dict) -> str:
 
     Run folders from before that file have only eval.json's device, that of the evaluating process.
     """
-    from cnap_jax.cli import PROCESSES_FILE
+    from cnap_jax.runs.training_run import PROCESSES_FILE
 
     processes = run_dir / PROCESSES_FILE
     if not processes.exists():

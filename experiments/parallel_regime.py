@@ -42,7 +42,9 @@ import script_path  # noqa: F401  (first: experiments/mujoco.py would shadow the
 import numpy as np
 import tyro
 
-from cnap_jax.cli import PROCESSES_FILE, chunk_size
+from cnap_jax.runs.training_run import PROCESSES_FILE
+
+from cnap_jax.training.chunked import chunk_size
 from cnap_jax.config import preset
 from cnap_jax.training.metrics_log import TENSORBOARD_DIR, read_metrics
 

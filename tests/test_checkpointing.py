@@ -13,10 +13,11 @@ import optax
 import pytest
 import tyro
 
-from cnap_jax.cli import NonFiniteError, TrainArgs, config_from_args, find_non_finite, main, train_run
+from cnap_jax.cli import TrainArgs, config_from_args, main
 from cnap_jax.config import ENVS, PRESETS, preset
 from cnap_jax.runs.run_folder import abstract_train_state, train_keys
 from cnap_jax.runs.run_lock import LOCK_FILE
+from cnap_jax.runs.training_run import train_run
 from cnap_jax.training.checkpoints import (
     CheckpointError,
     CheckpointSettings,
@@ -24,6 +25,7 @@ from cnap_jax.training.checkpoints import (
     config_to_json,
     restore_latest,
 )
+from cnap_jax.training.chunked import NonFiniteError, find_non_finite
 from cnap_jax.training.loop import make_train
 from cnap_jax.training.stopping import TIME_LIMIT_EXIT_CODE
 from tiny_runs import (

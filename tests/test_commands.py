@@ -13,6 +13,7 @@ from cnap_jax.config import preset
 from cnap_jax.gnn_executor.imitation import PretrainConfig
 from cnap_jax.progress import format_duration, phase
 from cnap_jax.runs.run_folder import abstract_train_state
+from cnap_jax.training import chunked
 from cnap_jax.training.checkpoints import restore_latest
 from tiny_runs import reference_run
 
@@ -56,7 +57,7 @@ def test_phases_and_the_first_chunk_say_how_long_things_take(capsys):
         pass
     assert capsys.readouterr().err == "compiling...\ncompiling: 0 s\n"
     config = preset("mountaincar", "paper")
-    assert cli._estimate(config, chunk=1, chunk_seconds=2.0, remaining_updates=20) == (
+    assert chunked._estimate(config, chunk=1, chunk_seconds=2.0, remaining_updates=20) == (
         f"first chunk: 2,498 steps/s; training should take about 40 s on this {jax.devices()[0].device_kind} device"
     )
     assert [format_duration(seconds) for seconds in (42, 725, 12000)] == ["42 s", "12 min 5 s", "3 h 20 min"]

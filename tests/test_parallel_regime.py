@@ -24,7 +24,7 @@ EXPERIMENTS = Path(__file__).parents[1] / "experiments"
 BATCH = 2048
 UPDATES = 40
 CHECKPOINT_EVERY = 4
-"""With 40 updates, chunks of 2 updates (`cnap_jax.cli.chunk_size`)."""
+"""With 40 updates, chunks of 2 updates (`cnap_jax.training.chunked.chunk_size`)."""
 
 
 def load_script():

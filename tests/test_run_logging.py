@@ -10,9 +10,9 @@ import pytest
 from tensorboardX.proto import event_pb2
 
 from cnap_jax.agents import factory
-from cnap_jax.cli import train_run
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig, preset
 from cnap_jax.gnn_executor.processor import init_executor, processor_params_of
+from cnap_jax.runs.training_run import train_run
 from cnap_jax.training import loop
 from cnap_jax.training.checkpoints import CheckpointSettings
 from cnap_jax.training.metrics_log import RunLogger, read_metrics

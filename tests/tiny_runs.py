@@ -10,9 +10,10 @@ import jax
 import numpy as np
 import tyro
 
-from cnap_jax.cli import TrainArgs, prepare_new_run, train_run
+from cnap_jax.cli import TrainArgs, prepare_new_run
 from cnap_jax.config import TrainConfig
 from cnap_jax.runs.run_folder import abstract_train_state
+from cnap_jax.runs.training_run import train_run
 from cnap_jax.training.checkpoints import config_to_json, restore_latest
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.records import TrainState
