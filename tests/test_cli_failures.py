@@ -9,6 +9,8 @@ import pytest
 
 from cnap_jax import cli
 from cnap_jax.failures import describe
+from cnap_jax.runs import training_run
+from cnap_jax.training import chunked
 from tiny_runs import TINY_ARGS, final_state, problem_lines, saved_steps
 
 OUT_OF_MEMORY = "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 58341601712 bytes."
@@ -90,12 +92,14 @@ def test_a_rollout_larger_than_the_device_is_refused_before_compiling(tmp_path, 
     assert not (tmp_path / "huge").exists()
 
 
-@pytest.mark.parametrize("failing", ["make_layout", "compile_chunk"], ids=["before-initialization", "compiling-the-chunk"])
-def test_out_of_memory_in_xla_is_one_sentence_and_leaves_no_folder(tmp_path, capsys, monkeypatch, failing):
+@pytest.mark.parametrize(
+    "module, failing", [(training_run, "make_layout"), (chunked, "compile_chunk")], ids=["before-initialization", "compiling-the-chunk"]
+)
+def test_out_of_memory_in_xla_is_one_sentence_and_leaves_no_folder(tmp_path, capsys, monkeypatch, module, failing):
     def exhausted(*args, **kwargs):
         raise jax.errors.JaxRuntimeError(OUT_OF_MEMORY)
 
-    monkeypatch.setattr(cli, failing, exhausted)
+    monkeypatch.setattr(module, failing, exhausted)
     assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 1
     assert problem_lines(capsys.readouterr().err) == [
         "error: the device ran out of memory (58.3 GB requested); lower --num-envs, --unroll-length or --seeds "
