@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 # The object API draws without pyplot's global backend, so that plotting in a notebook or a
 # headless process works alike.
 from matplotlib.figure import Figure
