@@ -61,7 +61,7 @@ def test_a_read_only_out_is_refused_before_anything_runs(tmp_path, capsys):
         (lambda tmp: ["--resume", str(tmp / "missing")], lambda tmp: f"error: --resume {tmp / 'missing'}: there is no such folder.\n"),
         (
             lambda tmp: ["--agent", "cnap", "--executor", str(tmp)],
-            lambda tmp: "error: agent.executor must be one of erdos_renyi, binary or the directory of a pretrained executor "
+            lambda tmp: "error: agent.executor must be one of erdos_renyi, binary, cartpole_tree or the directory of a pretrained executor "
             f"(with its manifest.json); got '{tmp}'.\n",
         ),
         (
