@@ -55,6 +55,17 @@ def as_runs_by_tasks(scores: np.ndarray) -> np.ndarray:
 
 
 def _bootstrap(scores: np.ndarray | list[np.ndarray], aggregate, reps: int) -> Estimate:
+    # rliable's StratifiedBootstrap draws its resamples from numpy's global generator, not from
+    # the random_state it is given: seed that too, and put it back after.
+    global_state = np.random.get_state()
+    np.random.seed(SEED)
+    try:
+        return _seeded_bootstrap(scores, aggregate, reps)
+    finally:
+        np.random.set_state(global_state)
+
+
+def _seeded_bootstrap(scores: np.ndarray | list[np.ndarray], aggregate, reps: int) -> Estimate:
     with warnings.catch_warnings():
         # rliable hands arch a RandomState, which arch deprecates; the numbers are the same.
         warnings.simplefilter("ignore", FutureWarning)

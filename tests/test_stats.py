@@ -40,3 +40,13 @@ def test_bad_shapes_are_refused_with_a_sentence():
         stats.probability_of_improvement(np.zeros((3, 2)), np.zeros((3, 1)))
     with pytest.raises(ValueError, match="successes"):
         stats.success_rate(3, 2)
+
+
+def test_intervals_are_the_same_each_time_and_leave_numpy_s_global_generator_alone():
+    x, y = np.array([30.0, 35, 37, 40, 44]), np.array([20.0, 25, 40, 41, 50])
+    np.random.seed(7)
+    expected_draw = np.random.rand()
+    np.random.seed(7)
+    first = (stats.mean(x, reps=500), stats.probability_of_improvement(x, y, reps=500))
+    assert np.random.rand() == expected_draw
+    assert (stats.mean(x, reps=500), stats.probability_of_improvement(x, y, reps=500)) == first
