@@ -70,8 +70,8 @@ def agents_of(env: str) -> tuple[str, ...]:
 class Args:
     """Train, report or render the MuJoCo experiments."""
 
-    command: tyro.conf.Positional[Literal["train", "report", "figure", "frames"]]
-    """train: train (or resume) the runs; report: tables, curves and CSVs; figure: the figures from --curves; frames: the appendix's frames."""
+    command: tyro.conf.Positional[Literal["train", "report", "figure", "improvement", "frames"]]
+    """train: train (or resume) the runs; report: tables, curves and CSVs; figure: the figures from --curves; improvement: P(CNAP > PPO) from --curves; frames: the appendix's frames."""
     figures: tuple[int, ...] = (4, 5)
     """The paper's figures whose envs are used (4: Swimmer, HalfCheetah; 5: Humanoid, HumanoidStandup)."""
     envs: tuple[str, ...] = ()
@@ -97,7 +97,7 @@ class Args:
     results_dir: Path = RESULTS
     """Folder that receives tables, curves and frames."""
     curves: tuple[Path, ...] = ()
-    """For `figure`: the `mujoco_curves.csv` files of earlier reports (where two hold an env's agent, the last wins)."""
+    """For `figure` and `improvement`: the `mujoco_curves.csv` files of earlier reports (where two hold an env's agent, the last wins)."""
 
 
 def selected_agents(args: Args) -> list[tuple[str, str]]:
@@ -320,9 +320,49 @@ def report(args: Args) -> None:
                 f"{equal.mean():.1f} +- {equal.std():.1f} at {int(curve.steps[up_to_shortest][-1]):,} | {summary('greedy')} | "
                 f"{summary('sampled')} | {wall} | {curve.card} |"
             )
+    lines += [""] + improvement_lines(curves)
     (args.results_dir / "mujoco.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     draw_figures(curves, args.results_dir)
+
+
+def improvement_lines(curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]) -> list[str]:
+    """A markdown section: per env, every CNAP agent's final training return against PPO's, with
+    rliable's intervals and P(CNAP > PPO), from curves ((env, agent) -> steps `[U]`, returns `[S, U]`)."""
+    from cnap_jax import stats  # Here only: training needs no statistics library.
+
+    lines = ["## CNAP against PPO: probability of improvement", "",
+             "Per seed, the training return over the last 10% of the updates up to the shorter run's last update "
+             "(`at env steps`), as in the table above; mean over seeds with its 95% stratified-bootstrap interval, "
+             "and P(CNAP > PPO), the probability that a seed of CNAP beats a seed of PPO (0.5: no difference), with "
+             "its bootstrap interval (rliable, `cnap_jax.stats`). Five seeds a side give wide intervals.", "",
+             "| env | agent | seeds | at env steps | CNAP, mean [95% CI] | PPO, mean [95% CI] | P(CNAP > PPO) [95% CI] |",
+             "|---|---|---|---|---|---|---|"]
+    for (env, agent), (steps, returns) in curves.items():
+        if agent == "ppo" or (env, "ppo") not in curves:
+            continue
+        ppo_steps, ppo_returns = curves[env, "ppo"]
+        common = min(steps[-1], ppo_steps[-1])
+        cnap, ppo = final_return(returns[:, steps <= common]), final_return(ppo_returns[:, ppo_steps <= common])
+        lines.append(
+            f"| {env} | CNAP {SAMPLER_TITLES[agent]} | {len(cnap)} vs {len(ppo)} | {int(common):,} | {stats.mean(cnap).text(1)} | "
+            f"{stats.mean(ppo).text(1)} | {stats.probability_of_improvement(cnap, ppo).text()} |"
+        )
+    return lines
+
+
+def improvement(args: Args) -> None:
+    """Writes `mujoco_improvement.md`, `improvement_lines` of the curves CSVs of earlier reports (`--curves`)."""
+    if not args.curves:
+        raise SystemExit("error: improvement needs --curves, the mujoco_curves.csv files to compare.")
+    args.results_dir.mkdir(parents=True, exist_ok=True)
+    sources = ", ".join(f"`{path}`" for path in args.curves)
+    lines = ["# MuJoCo (Figures 4 and 5): CNAP against PPO", "", f"From {sources}.", ""]
+    lines += improvement_lines(read_curves(args.curves, selected_agents(args)))
+    path = args.results_dir / "mujoco_improvement.md"
+    path.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"wrote {path}")
 
 
 def read_curves(paths: tuple[Path, ...], selected: list[tuple[str, str]]) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
@@ -426,7 +466,7 @@ def frames(args: Args) -> None:
 
 
 def main(args: Args) -> None:
-    {"train": train, "report": report, "figure": figures_from_curves, "frames": frames}[args.command](args)
+    {"train": train, "report": report, "figure": figures_from_curves, "improvement": improvement, "frames": frames}[args.command](args)
 
 
 if __name__ == "__main__":
