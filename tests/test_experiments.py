@@ -1,4 +1,4 @@
-"""`experiments/mujoco.py`: which runs it trains, and how its report reads a lanes run."""
+"""`experiments/mujoco.py` (which runs it trains, how its report reads a lanes run) and `experiments/mountaincar.py`'s rows."""
 
 import dataclasses
 import importlib.util
@@ -16,10 +16,10 @@ EXPERIMENTS = Path(__file__).parents[1] / "experiments"
 FOUR_SAMPLERS = ("manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling")
 
 
-def load_mujoco_script():
+def load_mujoco_script(name="mujoco"):
     """The script under another module name, so that it does not stand for the mujoco package."""
     sys.path.insert(0, str(EXPERIMENTS))  # For its `import script_path`, which takes the folder out again.
-    spec = importlib.util.spec_from_file_location("mujoco_experiments", EXPERIMENTS / "mujoco.py")
+    spec = importlib.util.spec_from_file_location(f"{name}_experiments", EXPERIMENTS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # Its dataclasses look their module up there.
     spec.loader.exec_module(module)
@@ -108,3 +108,19 @@ def test_mujoco_train_gives_its_runs_a_shared_compilation_cache(tmp_path, monkey
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "own_cache"))
     script.train(args)
     assert environments[-1]["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "own_cache")
+
+
+def test_mountaincar_rows_keep_their_keys_and_build_their_ablations():
+    script = load_mujoco_script("mountaincar")
+    assert script.Variant("cnap_r", 10).key == "cnap_r/10/1"  # As in the 10-seed store.
+    zeroed = script.Variant("cnap_r", 10, planning="zeroed")
+    assert zeroed.key == "cnap_r/10/1/planning=zeroed" and zeroed.changes == "planning zeroed"
+    keys = [variant.key for _, variants in script.TABLES.values() for variant in variants]
+    assert len(set(keys)) == len({variant for _, variants in script.TABLES.values() for variant in variants})
+    baseline = script.Variant("ppo_transe", 10).config(seeds=2, eval_episodes=3, seed=0)
+    assert (baseline.agent.kind, baseline.agent.planning, baseline.agent.pretrain_episodes) == ("cnap", "none", 1000)
+    authors_b = script.TABLES["authors"][1][1].config(seeds=2, eval_episodes=3, seed=0)
+    assert (authors_b.agent.executor, authors_b.agent.policy_head_init, authors_b.ppo.gae_lambda) == ("cartpole_tree", "pytorch", 1.0)
+    assert script.Variant("cnap_b", 10, preset="authors").ppo_reference == script.Variant("ppo", 10, preset="authors")
+    row = script.Row(0.0, 0.0, [0.0, 1.0], [0.0, 0.0], [0, 0], 1.0, "cpu", training_rollout_means=[[-3.0, 2.0, float("nan")], [1.0, -1.0, 0.5]])
+    np.testing.assert_array_equal(script.authors_reading(row), [2.0, 1.0])
