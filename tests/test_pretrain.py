@@ -100,3 +100,18 @@ def assert_reproduces_manifest_metrics(name, root=None):
 @pytest.mark.parametrize("name", SHIPPED_EXECUTORS)
 def test_shipped_executor_reproduces_its_manifest_metrics(name):
     assert_reproduces_manifest_metrics(name)
+
+
+def test_cartpole_tree_pretraining_takes_the_tree_s_size_and_ships_its_executor():
+    config = PretrainConfig(graph="cartpole_tree")
+    assert (config.states, config.actions) == (1679, 2)
+    with pytest.raises(ConfigError, match="num_actions"):
+        PretrainConfig(graph="cartpole_tree", num_actions=3)
+    processor, manifest = load_executor("cartpole_tree")
+    assert (manifest["graph_type"], manifest["num_states"], manifest["hidden"]) == ("cartpole_tree", 1679, 50)
+    assert "layer_norm" in processor["params"]
+
+
+@pytest.mark.slow  # 32 rollouts over the 1679-state tree.
+def test_cartpole_tree_executor_reproduces_its_manifest_metrics():
+    assert_reproduces_manifest_metrics("cartpole_tree")
