@@ -72,7 +72,7 @@ class TrainArgs:
     agent: str = "ppo"
     """Agent: ppo (the paper's PPO Baseline) or cnap."""
     preset: str = "paper"
-    """Hyperparameters: paper (the paper's regime) or fast (thousands of parallel envs, for a GPU)."""
+    """Hyperparameters: paper (the paper's regime), fast (thousands of parallel envs, for a GPU) or authors (the authors' released code's settings where they are config fields)."""
     seeds: int = 1
     """Seeds trained at once under jax.vmap."""
     seed: int = 0
@@ -92,7 +92,7 @@ class TrainArgs:
     bins: int | None = None
     """Bins per action dimension; default: the preset's."""
     executor: str | None = None
-    """CNAP executor: erdos_renyi (CNAP-R) or binary (CNAP-B); default: the preset's."""
+    """CNAP executor: erdos_renyi (CNAP-R), binary (CNAP-B, our 20-state line), cartpole_tree (CNAP-B, the authors' binary tree) or the folder of one; default: the preset's."""
     sampler: str | None = None
     """CNAP neighbour sampler: expand_all, manual_gaussian, learned_gaussian, reuse_policy, learned_sampling, uniform."""
     lane_samplers: tuple[str, ...] | None = None
@@ -105,6 +105,10 @@ class TrainArgs:
     """CNAP: weight of the transition model's TransE loss; default: the preset's."""
     pretrain_episodes: int | None = None
     """CNAP: random-action episodes the transition model is pre-trained on (0: none); default: the preset's."""
+    planning: str | None = None
+    """CNAP: what the heads read beside z: executor (CNAP), zeroed (zeros: the planning ablation) or none (no tree: PPO with CNAP's TransE encoder); default: executor."""
+    policy_head_init: str | None = None
+    """Policy-head init: orthogonal (gain 0.01) or pytorch (torch.nn.Linear's default, as the authors' code); default: the preset's."""
     eval_episodes: int | None = None
     """Evaluation episodes per seed; default: 100 (when resuming: the run's)."""
     out: Path = Path("runs")
@@ -155,6 +159,8 @@ def config_from_args(args: TrainArgs) -> TrainConfig:
         "gnn_steps": args.gnn_steps,
         "transition_coef": args.transition_coef,
         "pretrain_episodes": args.pretrain_episodes,
+        "planning": args.planning,
+        "policy_head_init": args.policy_head_init,
     }
     given = lambda overrides: {k: v for k, v in overrides.items() if v is not None}  # noqa: E731
     check_agent_overrides(args.agent, [name for name in given(agent_overrides) if name != "kind"])

@@ -270,7 +270,9 @@ def validate(config: TrainConfig) -> None:
             raise ConfigError(message)
 
 
-CNAP_ONLY_FIELDS = ("executor", "sampler", "lane_samplers", "num_neighbours", "gnn_steps", "transition_coef", "pretrain_episodes")
+CNAP_ONLY_FIELDS = (
+    "executor", "sampler", "lane_samplers", "num_neighbours", "gnn_steps", "transition_coef", "pretrain_episodes", "planning",
+)
 """AgentConfig fields that only the cnap agent reads."""
 
 

@@ -132,7 +132,9 @@ TABLES = {
     ),
     "init": (
         "Policy-head init: ours (orthogonal, gain 0.01) against PyTorch's default, 10 bins",
-        [Variant(a, 10, policy_head_init=init) for init in ("orthogonal", "pytorch") for a in ("ppo", "cnap_b", "cnap_r")],
+        [Variant(a, 10, policy_head_init=init) for init in ("orthogonal", "pytorch") for a in ("ppo", "cnap_b", "cnap_r")]
+        # The planning controls under PyTorch's init, where CNAP solved more seeds than PPO.
+        + [Variant("ppo_transe", 10, policy_head_init="pytorch"), Variant("cnap_r", 10, planning="zeroed", policy_head_init="pytorch")],
     ),
     "2": ("Table 2: action bins", [Variant(a, n) for a in ("ppo", "cnap_b", "cnap_r") for n in (5, 10, 15)]),
     "authors": (
@@ -157,6 +159,10 @@ PLANNING_COMPARISONS = [
     (Variant("cnap_b", 10, graph="cartpole_tree"), Variant("cnap_b", 10), "the authors' tree against our line"),
     (Variant("cnap_r", 10, policy_head_init="pytorch"), Variant("cnap_r", 10), "PyTorch's init against ours, CNAP-R"),
     (Variant("ppo", 10, policy_head_init="pytorch"), Variant("ppo", 10), "PyTorch's init against ours, PPO"),
+    (Variant("cnap_r", 10, policy_head_init="pytorch"), Variant("cnap_r", 10, planning="zeroed", policy_head_init="pytorch"),
+     "does CNAP-R's executor output help under PyTorch's init?"),
+    (Variant("cnap_r", 10, policy_head_init="pytorch"), Variant("ppo_transe", 10, policy_head_init="pytorch"),
+     "CNAP-R against the baseline with its encoder, PyTorch's init"),
 ]
 
 

@@ -1,5 +1,6 @@
 """What the commands show a user around their work: their names, a quiet start, durations, defaults."""
 
+import dataclasses
 import subprocess
 import sys
 from pathlib import Path
@@ -7,9 +8,10 @@ from types import SimpleNamespace
 
 import jax
 import pytest
+import tyro
 
 from cnap_jax import cli, evaluate, plot
-from cnap_jax.config import preset
+from cnap_jax.config import ConfigError, preset
 from cnap_jax.gnn_executor.imitation import PretrainConfig
 from cnap_jax.progress import format_duration, phase
 from cnap_jax.runs.run_folder import abstract_train_state
@@ -39,6 +41,18 @@ def test_reading_a_run_logs_no_read_only_notice(tmp_path_factory, caplog):
 def test_pretrain_writes_under_the_working_folder_unless_told_otherwise():
     assert PretrainConfig(graph="binary").out_dir == Path("executors") / "binary"
     assert PretrainConfig(out=Path("elsewhere")).out_dir == Path("elsewhere")
+
+
+def test_the_ablation_flags_reach_the_config_and_cnap_only_ones_are_refused_for_ppo():
+    args = ["--env", "mountaincar", "--agent", "cnap", "--planning", "zeroed", "--policy-head-init", "pytorch",
+            "--executor", "cartpole_tree", "--preset", "authors"]
+    config = cli.config_from_args(tyro.cli(cli.TrainArgs, args=args))
+    assert (config.agent.planning, config.agent.policy_head_init, config.agent.executor) == ("zeroed", "pytorch", "cartpole_tree")
+    assert config == dataclasses.replace(
+        preset("mountaincar", "authors"), agent=dataclasses.replace(
+            preset("mountaincar", "authors").agent, kind="cnap", planning="zeroed", executor="cartpole_tree"))
+    with pytest.raises(ConfigError, match="agent.planning only apply to the cnap agent"):
+        cli.config_from_args(tyro.cli(cli.TrainArgs, args=["--env", "mountaincar", "--planning", "none"]))
 
 
 def test_the_header_says_how_total_steps_was_rounded_and_that_paper_mujoco_is_long_on_a_cpu(capsys):
