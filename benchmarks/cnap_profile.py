@@ -55,6 +55,10 @@ class Args:
     """K."""
     gnn_steps: tuple[int, ...] = (1, 2)
     """Tree depths to profile."""
+    tree_precisions: tuple[str, ...] = ("default",)
+    """CNAP: matmul algorithms of the tree to profile at each depth (`agent.tree_precision`)."""
+    skip_compile: bool = False
+    """Leave out the compile seconds of one `Trainer.run` update (the physics' share dominates them)."""
     repeats: int = 20
     """Timed calls per part (after one compiling call); the median is reported."""
     trace_dir: str | None = None
@@ -146,13 +150,16 @@ def cnap_parts(agent, params, obs: jax.Array, keys: jax.Array, args: Args) -> di
 def main(args: Args) -> None:
     device = jax.devices()[0]
     results = {"args": dataclasses.asdict(args), "device": device.device_kind, "jax": jax.__version__, "agents": {}}
-    variants = [("ppo", 1)] + [("cnap", depth) for depth in args.gnn_steps]
-    for agent, depth in variants:
+    variants = [("ppo", 1, "default")] + [
+        ("cnap", depth, precision) for depth in args.gnn_steps for precision in args.tree_precisions]
+    for agent, depth, precision in variants:
         config = benchmark_config(args.env, agent, args.sampler, args.num_envs, args.unroll_length, 8,
-                                  args.num_minibatches, 1, neighbours=args.neighbours, gnn_steps=depth)
+                                  args.num_minibatches, 1, neighbours=args.neighbours, gnn_steps=depth,
+                                  tree_precision=precision)
         trainer = make_train(config)
-        name = agent if agent == "ppo" else f"cnap_d{depth}"
-        measured = compile_seconds(trainer) | profile_agent(trainer, dataclasses.replace(
+        name = "ppo" if agent == "ppo" else f"cnap_d{depth}" + ("" if precision == "default" else f"_{precision}")
+        measured = {} if args.skip_compile else compile_seconds(trainer)
+        measured |= profile_agent(trainer, dataclasses.replace(
             args, trace_dir=f"{args.trace_dir}/{name}" if args.trace_dir else None))
         results["agents"][name] = measured
         # Printed as soon as measured, so a run cut short keeps what it has.

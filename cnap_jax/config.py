@@ -18,6 +18,8 @@ SAMPLERS = ("expand_all", "manual_gaussian", "learned_gaussian", "reuse_policy",
 PRESETS = ("paper", "fast", "authors")
 POLICY_HEAD_INITS = ("orthogonal", "pytorch")
 PLANNING = ("executor", "zeroed", "none")
+TREE_PRECISIONS = ("default", "BF16_BF16_F32", "TF32_TF32_F32", "F32_F32_F32")
+"""`agent.tree_precision`'s choices: the platform's default or one of `jax.lax.DotAlgorithmPreset`'s names."""
 MUJOCO_ENVS = ("swimmer", "halfcheetah", "humanoid", "humanoidstandup", "ant", "hopper", "walker2d")
 ENVS = ("mountaincar",) + MUJOCO_ENVS
 
@@ -130,6 +132,8 @@ class AgentConfig:
     """CNAP: minibatch size of that pre-training."""
     policy_head_init: str = "orthogonal"
     """Init of the policy head: 'orthogonal' (gain 0.01, bias 0) or 'pytorch' (torch.nn.Linear's default: weight and bias U(+-1/sqrt(fan_in)), as the authors' code)."""
+    tree_precision: str = "default"
+    """CNAP: matmul algorithm of the planning tree and executor (encoder, transition, projections, processor rounds; not the heads or the TransE loss): 'default' (the platform's: float32 on CPU, TF32 on recent NVIDIA GPUs) or a `jax.lax.DotAlgorithmPreset` name, e.g. 'BF16_BF16_F32' (bf16 inputs, f32 accumulation)."""
     planning: str = "executor"
     """CNAP: what the heads read beside z: 'executor' the executed tree (CNAP), 'zeroed' zeros in its place (the planning ablation: heads see [z, 0]), 'none' nothing (no tree: the PPO Baseline with CNAP's pre-trained encoder and TransE loss, the authors' baseline)."""
 
@@ -225,6 +229,10 @@ def validate(config: TrainConfig) -> None:
             config.agent.planning == "executor" or config.agent.kind == "cnap",
             f"agent.planning {config.agent.planning!r} ablates CNAP's executor and needs agent.kind cnap; got {config.agent.kind!r}.",
         ),
+        (
+            config.agent.tree_precision in TREE_PRECISIONS,
+            f"agent.tree_precision must be one of {', '.join(TREE_PRECISIONS)}; got {config.agent.tree_precision!r}.",
+        ),
         (config.agent.hidden_size >= 1, f"agent.hidden_size must be positive; got {config.agent.hidden_size}."),
         (config.agent.embedding_size >= 1, f"agent.embedding_size must be positive; got {config.agent.embedding_size}."),
         (
@@ -272,6 +280,7 @@ def validate(config: TrainConfig) -> None:
 
 CNAP_ONLY_FIELDS = (
     "executor", "sampler", "lane_samplers", "num_neighbours", "gnn_steps", "transition_coef", "pretrain_episodes", "planning",
+    "tree_precision",
 )
 """AgentConfig fields that only the cnap agent reads."""
 

@@ -1,7 +1,9 @@
 import dataclasses
 
+import jax
 import pytest
 
+from cnap_jax.agents.factory import make_agent
 from cnap_jax.config import ENVS, PRESETS, ConfigError, preset, validate
 
 
@@ -72,8 +74,18 @@ def test_authors_preset_is_paper_with_the_authors_code_settings():
     assert (paper.agent.policy_head_init, paper.agent.planning) == ("orthogonal", "executor")
 
 
-@pytest.mark.parametrize("field, value", [("policy_head_init", "xavier"), ("planning", "half")])
+@pytest.mark.parametrize("field, value", [("policy_head_init", "xavier"), ("planning", "half"), ("tree_precision", "bfloat16")])
 def test_bad_ablation_options_are_refused(field, value):
     config = preset("mountaincar")
     with pytest.raises(ConfigError, match=f"agent.{field}"):
         validate(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="cnap", **{field: value})))
+
+
+def test_reduced_tree_precision_on_the_cpu_says_it_needs_a_gpu():
+    config = preset("mountaincar")
+    config = dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="cnap", tree_precision="BF16_BF16_F32"))
+    validate(config)
+    if jax.default_backend() != "cpu":
+        pytest.skip("the check is for CPUs")
+    with pytest.raises(ConfigError, match="needs a GPU"):
+        make_agent(config, action_dim=1)

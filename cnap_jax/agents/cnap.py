@@ -299,6 +299,8 @@ class CNAPAgent:
       transition_coef: weight of the TransE loss.
       transition_hinge: hinge of the negative term.
       transition_sigma: energies are squared distances divided by 2 sigma^2.
+      tree_precision: the matmul algorithm (`jax.default_matmul_precision`) of the tree's
+        growth and execution, forward and backward; None: the platform's default.
     """
 
     network: CNAPNetwork
@@ -306,6 +308,7 @@ class CNAPAgent:
     transition_coef: float
     transition_hinge: float
     transition_sigma: float
+    tree_precision: str | None = None
 
     def init(self, key: jax.Array, observation_size: int, lane: jax.Array | int = 0) -> Params:
         """Parameters that plan with sampler `network.tree.samplers[lane]`."""
@@ -320,11 +323,13 @@ class CNAPAgent:
         if self.network.planning == "none":
             logits, value = self.network.apply(params, obs, method=CNAPNetwork.read_embedding)
             return AgentOutput(logits=logits, value=value, aux={})
-        planning_tree = self.network.apply(params, obs, key, method=CNAPNetwork.grow_tree)
-        root_latent = None
-        if self.network.planning == "executor":
-            frozen = jax.lax.stop_gradient(self.processor_params)
-            root_latent = execute_tree(frozen, planning_tree.node_latents, planning_tree.edge_latents)
+        # The context is read as the dots are traced, so their transposes in the backward pass keep it.
+        with jax.default_matmul_precision(self.tree_precision):
+            planning_tree = self.network.apply(params, obs, key, method=CNAPNetwork.grow_tree)
+            root_latent = None
+            if self.network.planning == "executor":
+                frozen = jax.lax.stop_gradient(self.processor_params)
+                root_latent = execute_tree(frozen, planning_tree.node_latents, planning_tree.edge_latents)
         logits, value = self.network.apply(params, planning_tree.embedding, root_latent, method=CNAPNetwork.read_out)
         return AgentOutput(logits=logits, value=value, aux=planning_tree.diagnostics)
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jax
+
 from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, TreeSpec
 from cnap_jax.agents.networks import Agent, BaselineAgent
 from cnap_jax.config import EXECUTORS, ConfigError, TrainConfig
@@ -32,6 +34,8 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
             f"agent.sampler expand_all would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
             f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose a sampler or raise the limit."
         )
+    if agent.tree_precision not in ("default", "F32_F32_F32") and jax.default_backend() == "cpu":
+        raise ConfigError(f"agent.tree_precision {agent.tree_precision} needs a GPU: the CPU computes matmuls in float32 only.")
     if agent.executor in EXECUTORS:
         processor_params, manifest = load_executor(agent.executor)
     else:
@@ -61,4 +65,5 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
         transition_coef=agent.transition_coef,
         transition_hinge=agent.transition_hinge,
         transition_sigma=agent.transition_sigma,
+        tree_precision=None if agent.tree_precision == "default" else agent.tree_precision,
     )
