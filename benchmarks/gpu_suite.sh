@@ -34,7 +34,8 @@ bench() {  # bench NAME SECONDS ARGS...: a throughput.py run whose JSON joins re
 # device. part2: executor pretraining, a humanoid CLI run, Brax's PPO. part3: CNAP d = 2, 3
 # on shorter rollouts (K^d leaves per state). part4: the paper's regime on humanoid as the
 # figures train it: 5 seeds of one sampler, the four samplers x 5 seeds as lanes of one
-# program, 20 seeds of one sampler (results in lanes.jsonl).
+# program, 20 seeds of one sampler (results in lanes.jsonl). speed: the issue-27 goals' rates,
+# PPO beside CNAP d = 1 and d = 2 with the tree's matmuls at the platform's default and in bf16.
 part=${1:-all}
 if [ "$part" = all ] || [ "$part" = part1 ]; then
   bench ppo 200 --skip-brax --updates 3
@@ -56,5 +57,12 @@ if [ "$part" = all ] || [ "$part" = part4 ]; then
   step lanes_one_sampler_5 170 $lanes --seeds 5
   step lanes_four_samplers_20 190 $lanes --seeds 20 --lane-samplers manual_gaussian learned_gaussian reuse_policy learned_sampling
   step lanes_one_sampler_20 160 $lanes --seeds 20
+fi
+if [ "$part" = speed ]; then
+  bench ppo 150 --skip-brax --skip-physics --updates 3
+  bench cnap_d1 120 --agent cnap --executor "$EXECUTOR" --skip-brax --skip-physics --updates 3
+  bench cnap_d1_bf16 120 --agent cnap --executor "$EXECUTOR" --skip-brax --skip-physics --updates 3 --tree-precision BF16_BF16_F32
+  bench cnap_d2 120 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --skip-brax --skip-physics --updates 1
+  bench cnap_d2_bf16 120 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --skip-brax --skip-physics --updates 1 --tree-precision BF16_BF16_F32
 fi
 cat "$OUT/results.jsonl" "$OUT/lanes.jsonl" >> "$OUT/suite.log" 2>/dev/null
