@@ -175,62 +175,99 @@ class TrainConfig:
         return {name: np.flatnonzero(lanes == lane) for lane, name in enumerate(self.agent.lane_samplers)}
 
 
+Check = tuple[bool, str]
+"""A condition a valid configuration meets, and the sentence that says which field breaks it."""
+
+
 def validate(config: TrainConfig) -> None:
     """Raises ConfigError naming the first invalid field."""
-    ppo = config.ppo
     checks = [
         (config.env in ENVS, f"env must be one of {', '.join(ENVS)}; got {config.env!r}."),
-        (config.agent.kind in AGENTS, f"agent.kind must be one of {', '.join(AGENTS)}; got {config.agent.kind!r}."),
-        (config.agent.num_bins >= 2, f"agent.num_bins must be at least 2; got {config.agent.num_bins}."),
-        (
-            # manifest.json is cnap_jax.executor.MANIFEST_FILE; importing that module would pull in jax.
-            config.agent.executor in EXECUTORS or (Path(config.agent.executor) / "manifest.json").is_file(),
-            f"agent.executor must be one of {', '.join(EXECUTORS)} or the directory of a pretrained executor "
-            f"(with its manifest.json); got {config.agent.executor!r}.",
-        ),
-        (config.agent.sampler in SAMPLERS, f"agent.sampler must be one of {', '.join(SAMPLERS)}; got {config.agent.sampler!r}."),
-        (
-            all(name in SAMPLERS and name != "expand_all" for name in config.agent.lane_samplers),
-            f"agent.lane_samplers must be samplers other than expand_all (whose K differs); got {config.agent.lane_samplers}.",
-        ),
-        (
-            len(set(config.agent.lane_samplers)) == len(config.agent.lane_samplers),
-            f"agent.lane_samplers must not repeat a sampler; got {config.agent.lane_samplers}.",
-        ),
-        (
-            not config.agent.lane_samplers or (len(config.agent.lane_samplers) >= 2 and config.agent.kind == "cnap"),
-            f"agent.lane_samplers needs the cnap agent and at least two samplers; got {config.agent.lane_samplers}.",
-        ),
-        (
-            config.num_seeds % len(config.agent.samplers) == 0,
-            f"num_seeds ({config.num_seeds}) must be a multiple of the {len(config.agent.samplers)} lane samplers.",
-        ),
-        (config.agent.num_neighbours >= 1, f"agent.num_neighbours must be positive; got {config.agent.num_neighbours}."),
-        (1 <= config.agent.gnn_steps <= 3, f"agent.gnn_steps must be 1, 2 or 3; got {config.agent.gnn_steps}."),
-        (
-            math.isfinite(config.agent.transition_coef) and config.agent.transition_coef >= 0,
-            f"agent.transition_coef must be finite and non-negative; got {config.agent.transition_coef}.",
-        ),
-        (config.agent.transition_sigma > 0, f"agent.transition_sigma must be positive; got {config.agent.transition_sigma}."),
-        (config.agent.gumbel_temperature > 0, f"agent.gumbel_temperature must be positive; got {config.agent.gumbel_temperature}."),
-        (config.agent.pretrain_episodes >= 0, f"agent.pretrain_episodes must be non-negative; got {config.agent.pretrain_episodes}."),
-        (config.agent.pretrain_minibatch_size >= 1, f"agent.pretrain_minibatch_size must be positive; got {config.agent.pretrain_minibatch_size}."),
-        # The ablation options of issue 25.
-        (
-            config.agent.policy_head_init in POLICY_HEAD_INITS,
-            f"agent.policy_head_init must be one of {', '.join(POLICY_HEAD_INITS)}; got {config.agent.policy_head_init!r}.",
-        ),
-        (config.agent.planning in PLANNING, f"agent.planning must be one of {', '.join(PLANNING)}; got {config.agent.planning!r}."),
-        (
-            config.agent.planning == "executor" or config.agent.kind == "cnap",
-            f"agent.planning {config.agent.planning!r} ablates CNAP's executor and needs agent.kind cnap; got {config.agent.kind!r}.",
-        ),
-        (config.agent.hidden_size >= 1, f"agent.hidden_size must be positive; got {config.agent.hidden_size}."),
-        (config.agent.embedding_size >= 1, f"agent.embedding_size must be positive; got {config.agent.embedding_size}."),
+        *_agent_choice_checks(config.agent, config.num_seeds),
+        *_cnap_checks(config.agent),
+        *_network_checks(config.agent),
         (
             config.episode_length is None or config.episode_length >= 1,
             f"episode_length must be positive; got {config.episode_length}.",
         ),
+        *_ppo_checks(config.ppo),
+        (config.normalization.clip > 0, f"normalization.clip must be positive; got {config.normalization.clip}."),
+        (config.num_seeds >= 1, f"num_seeds must be positive; got {config.num_seeds}."),
+        (config.eval_episodes >= 1, f"eval_episodes must be positive; got {config.eval_episodes}."),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)
+
+
+def _agent_choice_checks(agent: AgentConfig, num_seeds: int) -> list[Check]:
+    """The agent, its executor and its samplers are known ones, and the seeds split evenly among the samplers."""
+    return [
+        (agent.kind in AGENTS, f"agent.kind must be one of {', '.join(AGENTS)}; got {agent.kind!r}."),
+        (agent.num_bins >= 2, f"agent.num_bins must be at least 2; got {agent.num_bins}."),
+        (
+            # manifest.json is cnap_jax.executor.MANIFEST_FILE; importing that module would pull in jax.
+            agent.executor in EXECUTORS or (Path(agent.executor) / "manifest.json").is_file(),
+            f"agent.executor must be one of {', '.join(EXECUTORS)} or the directory of a pretrained executor "
+            f"(with its manifest.json); got {agent.executor!r}.",
+        ),
+        (agent.sampler in SAMPLERS, f"agent.sampler must be one of {', '.join(SAMPLERS)}; got {agent.sampler!r}."),
+        (
+            all(name in SAMPLERS and name != "expand_all" for name in agent.lane_samplers),
+            f"agent.lane_samplers must be samplers other than expand_all (whose K differs); got {agent.lane_samplers}.",
+        ),
+        (
+            len(set(agent.lane_samplers)) == len(agent.lane_samplers),
+            f"agent.lane_samplers must not repeat a sampler; got {agent.lane_samplers}.",
+        ),
+        (
+            not agent.lane_samplers or (len(agent.lane_samplers) >= 2 and agent.kind == "cnap"),
+            f"agent.lane_samplers needs the cnap agent and at least two samplers; got {agent.lane_samplers}.",
+        ),
+        (
+            num_seeds % len(agent.samplers) == 0,
+            f"num_seeds ({num_seeds}) must be a multiple of the {len(agent.samplers)} lane samplers.",
+        ),
+    ]
+
+
+def _cnap_checks(agent: AgentConfig) -> list[Check]:
+    """CNAP's tree, transition model and pre-training have sizes and coefficients in range."""
+    return [
+        (agent.num_neighbours >= 1, f"agent.num_neighbours must be positive; got {agent.num_neighbours}."),
+        (1 <= agent.gnn_steps <= 3, f"agent.gnn_steps must be 1, 2 or 3; got {agent.gnn_steps}."),
+        (
+            math.isfinite(agent.transition_coef) and agent.transition_coef >= 0,
+            f"agent.transition_coef must be finite and non-negative; got {agent.transition_coef}.",
+        ),
+        (agent.transition_sigma > 0, f"agent.transition_sigma must be positive; got {agent.transition_sigma}."),
+        (agent.gumbel_temperature > 0, f"agent.gumbel_temperature must be positive; got {agent.gumbel_temperature}."),
+        (agent.pretrain_episodes >= 0, f"agent.pretrain_episodes must be non-negative; got {agent.pretrain_episodes}."),
+        (agent.pretrain_minibatch_size >= 1, f"agent.pretrain_minibatch_size must be positive; got {agent.pretrain_minibatch_size}."),
+    ]
+
+
+def _network_checks(agent: AgentConfig) -> list[Check]:
+    """The networks' init, planning ablation and widths are valid."""
+    return [
+        # The ablation options of issue 25.
+        (
+            agent.policy_head_init in POLICY_HEAD_INITS,
+            f"agent.policy_head_init must be one of {', '.join(POLICY_HEAD_INITS)}; got {agent.policy_head_init!r}.",
+        ),
+        (agent.planning in PLANNING, f"agent.planning must be one of {', '.join(PLANNING)}; got {agent.planning!r}."),
+        (
+            agent.planning == "executor" or agent.kind == "cnap",
+            f"agent.planning {agent.planning!r} ablates CNAP's executor and needs agent.kind cnap; got {agent.kind!r}.",
+        ),
+        (agent.hidden_size >= 1, f"agent.hidden_size must be positive; got {agent.hidden_size}."),
+        (agent.embedding_size >= 1, f"agent.embedding_size must be positive; got {agent.embedding_size}."),
+    ]
+
+
+def _ppo_checks(ppo: PPOConfig) -> list[Check]:
+    """PPO's sizes divide and cover the rollout, and its coefficients are in range."""
+    return [
         (ppo.num_envs >= 1, f"ppo.num_envs must be positive; got {ppo.num_envs}."),
         (ppo.unroll_length >= 1, f"ppo.unroll_length must be positive; got {ppo.unroll_length}."),
         (ppo.num_epochs >= 1, f"ppo.num_epochs must be positive; got {ppo.num_epochs}."),
@@ -261,13 +298,7 @@ def validate(config: TrainConfig) -> None:
             f"ppo.entropy_coef must be finite and non-negative; got {ppo.entropy_coef}.",
         ),
         (ppo.max_grad_norm > 0, f"ppo.max_grad_norm must be positive; got {ppo.max_grad_norm}."),
-        (config.normalization.clip > 0, f"normalization.clip must be positive; got {config.normalization.clip}."),
-        (config.num_seeds >= 1, f"num_seeds must be positive; got {config.num_seeds}."),
-        (config.eval_episodes >= 1, f"eval_episodes must be positive; got {config.eval_episodes}."),
     ]
-    for ok, message in checks:
-        if not ok:
-            raise ConfigError(message)
 
 
 CNAP_ONLY_FIELDS = (
