@@ -87,6 +87,13 @@ def check_writable_folder(out: Path) -> None:
         raise ConfigError(f"--out {out}: {existing} cannot be written (a read-only file system or no permission); choose another --out.")
 
 
+def write_atomically(path: Path, text: str) -> None:
+    """Replaces the file `path` by `text` at once: a process killed meanwhile leaves the old file or the new, never part of one."""
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_text(text)
+    os.replace(temporary, path)
+
+
 def describe(error: BaseException) -> str | None:
     """One sentence for an expected failure; None for an unexpected one, whose traceback should be seen."""
     if isinstance(error, WriteFailed):

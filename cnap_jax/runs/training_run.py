@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 
@@ -12,7 +11,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from cnap_jax.envs import make_env
-from cnap_jax.failures import close_all
+from cnap_jax.failures import close_all, write_atomically
 from cnap_jax.progress import phase
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries, summarize
@@ -66,7 +65,7 @@ def train_run(
     run_dir = Path(run_dir).absolute()
     run_dir.mkdir(parents=True, exist_ok=True)
     if resume is None:
-        _write_atomically(run_dir / "config.json", json.dumps(config_to_json(config), indent=2))
+        write_atomically(run_dir / "config.json", json.dumps(config_to_json(config), indent=2))
     with (run_dir / PROCESSES_FILE).open("a") as processes:
         processes.write(json.dumps({
             "resumed_at_update": 0 if resume is None else resume.step, **_machine(),
@@ -100,7 +99,7 @@ def train_run(
         raise
     close_all((checkpointer.close, logger.close))
 
-    _write_atomically(
+    write_atomically(
         run_dir / EVAL_FILE,
         json.dumps(
             {**{mode: summarize(r) for mode, r in returns.items()},
@@ -128,9 +127,3 @@ def train_run(
 def _machine() -> dict[str, str]:
     """What this process trains with, as eval.json and processes.jsonl record it."""
     return {"jax": jax.__version__, "device": jax.devices()[0].device_kind}
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)

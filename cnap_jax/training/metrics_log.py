@@ -15,14 +15,13 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import os
 from pathlib import Path
 
 import numpy as np
 import tensorboardX
 
 from cnap_jax.config import TrainConfig
-from cnap_jax.failures import WriteFailed
+from cnap_jax.failures import WriteFailed, write_atomically
 
 METRICS_FILE = "metrics.csv"
 TENSORBOARD_DIR = "tensorboard"
@@ -43,9 +42,7 @@ def _truncate_metrics(path: Path, last_update: int) -> None:
     header = next(csv.reader([lines[0]]))
     update_column = header.index("update")
     kept = [lines[0]] + [line for line in lines[1:] if int(next(csv.reader([line]))[update_column]) <= last_update]
-    temporary = path.with_suffix(".csv.tmp")
-    temporary.write_text("".join(kept))
-    os.replace(temporary, path)
+    write_atomically(path, "".join(kept))
 
 
 def read_metrics(run_dir: Path) -> dict[str, np.ndarray]:
