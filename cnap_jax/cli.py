@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import shutil
 import signal
 import sys
 import time
@@ -40,18 +39,11 @@ from cnap_jax.config import (
     validate,
 )
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
+from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_folder import abstract_train_state, trainer_for
-from cnap_jax.runs.run_lock import LOCK_FILE, RunLocked, hold_run_folder
-from cnap_jax.runs.training_run import EVAL_FILE, train_run
-from cnap_jax.training.checkpoints import (
-    CHECKPOINT_DIR,
-    Checkpoint,
-    CheckpointError,
-    CheckpointSettings,
-    has_checkpoint,
-    restore_latest,
-    set_aside,
-)
+from cnap_jax.runs.run_lock import RunLocked
+from cnap_jax.runs.training_run import train_run
+from cnap_jax.training.checkpoints import Checkpoint, CheckpointError, CheckpointSettings, restore_latest, set_aside
 from cnap_jax.training.chunked import NonFiniteError, chunk_size
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.memory_estimate import check_fits
@@ -197,9 +189,10 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
     config = config_from_args(args)
     trainer = trainer_for(config)
     run_dir = run_dir or new_run_dir(args)
-    if (run_dir / CHECKPOINT_DIR).exists():
+    folder = RunFolder(run_dir)
+    if folder.checkpoints_path.exists():
         raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
-    if run_dir.exists() and any(path.name != LOCK_FILE for path in run_dir.iterdir()):
+    if folder.holds_files():
         raise CheckpointError(f"{run_dir} exists and is not empty; choose another --name or --out.")
     settings = CheckpointSettings(
         every=args.checkpoint_every or chunk_size(config.ppo.num_updates),
@@ -253,9 +246,10 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
     resume = None
     if args.resume is not None:
         trainer, run_dir, settings, resume = prepare_resume(args)
-        if resume.step == trainer.config.ppo.num_updates and (run_dir / EVAL_FILE).exists():
+        folder = RunFolder(run_dir)
+        if resume.step == trainer.config.ppo.num_updates and folder.is_evaluated():
             print(
-                f"{run_dir} has finished all {resume.step} updates and its {EVAL_FILE} is left as it is; evaluate it "
+                f"{run_dir} has finished all {resume.step} updates and its {folder.eval_path.name} is left as it is; evaluate it "
                 f"again with: python -m cnap_jax.evaluate {run_dir} --episodes {trainer.config.eval_episodes}"
             )
             return 0
@@ -278,8 +272,9 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
         print(stopped, file=sys.stderr)
         return stopped.exit_code
     except BaseException:
-        if resume is None and not has_checkpoint(run_dir, after=0):
-            shutil.rmtree(run_dir, ignore_errors=True)
+        folder = RunFolder(run_dir)
+        if resume is None and not folder.has_checkpoint(after=0):
+            folder.remove()
         raise
     return 0
 
@@ -310,15 +305,15 @@ def main(argv: list[str] | None = None) -> int:
         try:
             run_dir = check_arguments(args)
             # The processes of a multi-host run share the folder: the first holds it for all.
-            with hold_run_folder(run_dir) if jax.process_index() == 0 else contextlib.nullcontext():
+            with RunFolder(run_dir).lock() if jax.process_index() == 0 else contextlib.nullcontext():
                 return _train_locked(args, run_dir)
         except (ConfigError, CheckpointError, RunLocked) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:
-            kept = run_dir is not None and has_checkpoint(run_dir)
+            kept = run_dir is not None and RunFolder(run_dir).has_checkpoint()
             print("interrupted; " + (f"continue from the newest checkpoint with: {RESUME_COMMAND} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
             return 128 + signal.SIGINT
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {RESUME_COMMAND} {run_dir}"
-            return report(error, args.debug, hint if run_dir is not None and has_checkpoint(run_dir) else "")
+            return report(error, args.debug, hint if run_dir is not None and RunFolder(run_dir).has_checkpoint() else "")

@@ -10,7 +10,6 @@ pooled, so that seeds trained in separate runs form one curve. A sampler-lanes r
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -21,8 +20,8 @@ import tyro
 
 from cnap_jax.failures import first_line
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
-from cnap_jax.training.checkpoints import CheckpointError, config_from_json
-from cnap_jax.training.metrics_log import METRICS_FILE, read_metrics
+from cnap_jax.runs.folder import RunFolder
+from cnap_jax.training.checkpoints import CheckpointError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,10 +40,10 @@ class PlotArgs:
     """Figure title; default: the runs' environments."""
 
 
-def _read(path: Path, read: Callable[[Path], Any]) -> Any:
-    """`read(path)`, or a ValueError that names the file of a run folder and why it does not read."""
+def _read(path: Path, read: Callable[[], Any]) -> Any:
+    """`read()` of the run folder's file `path`, or a ValueError that names the file and why it does not read."""
     try:
-        return read(path)
+        return read()
     except (OSError, ValueError, KeyError, TypeError, IndexError, CheckpointError) as error:
         raise ValueError(f"{path} does not read as a run folder's {path.name} ({type(error).__name__}: {first_line(error)}).") from error
 
@@ -70,10 +69,11 @@ def curves_from_runs(
     if not run_dirs:
         raise ValueError("give at least one run folder.")
     for index, run_dir in enumerate(run_dirs):
-        config = _read(Path(run_dir) / "config.json", lambda path: config_from_json(json.loads(path.read_text())))
-        metrics = _read(Path(run_dir) / METRICS_FILE, lambda path: read_metrics(path.parent))
+        folder = RunFolder(Path(run_dir))
+        config = _read(folder.config_path, folder.read_config)
+        metrics = _read(folder.metrics_path, folder.read_metrics)
         if metric not in metrics:
-            raise ValueError(f"{run_dir}/metrics.csv has no column {metric!r}.")
+            raise ValueError(f"{run_dir}/{folder.metrics_path.name} has no column {metric!r}.")
         label = labels[index] if labels is not None else paper_label(config.agent.kind, config.agent.executor)
         run_curves = curves_by_sampler(label, metrics["train/env_steps"][0], metrics[metric], config.seeds_by_sampler())
         for curve_label, (steps, values) in run_curves.items():

@@ -246,12 +246,12 @@ def card_of_run(run_dir: Path, evaluation: dict) -> str:
 
     Run folders from before that file have only eval.json's device, that of the evaluating process.
     """
-    from cnap_jax.runs.training_run import PROCESSES_FILE
+    from cnap_jax.runs.folder import RunFolder
 
-    processes = run_dir / PROCESSES_FILE
-    if not processes.exists():
+    processes = RunFolder(run_dir).read_processes()
+    if not processes:
         return evaluation.get("device", "n/a")
-    return " + ".join(dict.fromkeys(json.loads(line)["device"] for line in processes.read_text().splitlines()))
+    return " + ".join(dict.fromkeys(process["device"] for process in processes))
 
 
 def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:

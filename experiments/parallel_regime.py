@@ -42,7 +42,7 @@ import script_path  # noqa: F401  (first: experiments/mujoco.py would shadow the
 import numpy as np
 import tyro
 
-from cnap_jax.runs.training_run import PROCESSES_FILE
+from cnap_jax.runs.folder import RunFolder
 
 from cnap_jax.training.chunked import chunk_size
 from cnap_jax.config import preset
@@ -369,7 +369,7 @@ def our_series(args: Args, env: str, agent: str) -> Series | None:
     evaluation = json.loads((run_dir / "eval.json").read_text()) if (run_dir / "eval.json").exists() else {}
     final = np.array([last_scalar(run_dir / TENSORBOARD_DIR / f"seed_{seed}", "eval/sampled_return")
                       for seed in range(config.num_seeds)] if evaluation else [])
-    processes = [json.loads(line) for line in (run_dir / PROCESSES_FILE).read_text().splitlines()]
+    processes = RunFolder(run_dir).read_processes()
     segments = args.runs_dir / f"{MUJOCO.run_name(env, agent)}.segments.jsonl"
     return Series(
         steps=metrics["train/env_steps"][0], seconds=np.broadcast_to(seconds, metrics["train/episode_return"].shape),

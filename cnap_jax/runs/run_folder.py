@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -19,12 +18,12 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.runs.episodes import act, record_episode
-from cnap_jax.training.checkpoints import CHECKPOINT_DIR, FINAL_PARAMS_DIR, config_from_json, restore_latest
+from cnap_jax.runs.folder import RunFolder
+from cnap_jax.training.checkpoints import restore_latest
 from cnap_jax.training.loop import Trainer, make_train
 from cnap_jax.training.records import TrainState
 
@@ -81,13 +80,12 @@ class TrainedRun:
         return self.trainer.config
 
 
-def _load_final_params(run_dir: Path) -> TrainedRun:
+def _load_final_params(folder: RunFolder) -> TrainedRun:
     """The run from its `params/` and `config.json`, which a finished run keeps when `checkpoints/` is gone."""
-    config = config_from_json(json.loads((run_dir / "config.json").read_text()))
+    config = folder.read_config()
     abstract = abstract_train_state(config)
-    with ocp.StandardCheckpointer() as reader:
-        saved = reader.restore((run_dir / FINAL_PARAMS_DIR).absolute(), {"params": abstract.params, "obs_stats": abstract.obs_stats})
-    return TrainedRun(run_dir, trainer_for(config), saved["params"], saved["obs_stats"], config.ppo.num_updates)
+    params, obs_stats = folder.read_params(abstract.params, abstract.obs_stats)
+    return TrainedRun(folder.path, trainer_for(config), params, obs_stats, config.ppo.num_updates)
 
 
 def load_run(run_dir: Path | str) -> TrainedRun:
@@ -100,8 +98,9 @@ def load_run(run_dir: Path | str) -> TrainedRun:
       CheckpointError: the folder has neither a usable checkpoint nor `params/`.
     """
     run_dir = Path(run_dir)
-    if not (run_dir / CHECKPOINT_DIR).is_dir() and (run_dir / FINAL_PARAMS_DIR).is_dir():
-        return _load_final_params(run_dir)
+    folder = RunFolder(run_dir)
+    if not folder.checkpoints_path.is_dir() and folder.params_path.is_dir():
+        return _load_final_params(folder)
     checkpoint = restore_latest(run_dir, abstract_train_state)
     for step, reason in checkpoint.rejected:
         warnings.warn(f"{run_dir}: checkpoint {step} is unusable ({reason}); using {checkpoint.step}.", stacklevel=2)

@@ -2,32 +2,25 @@
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
 from cnap_jax.envs import make_env
-from cnap_jax.failures import close_all, write_atomically
+from cnap_jax.failures import close_all
 from cnap_jax.progress import phase
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
-from cnap_jax.runs.episodes import evaluate_seeds, format_summaries, summarize
+from cnap_jax.runs.episodes import evaluate_seeds, format_summaries
+from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_folder import eval_keys, train_keys
-from cnap_jax.training.checkpoints import FINAL_PARAMS_DIR, Checkpoint, CheckpointSettings, RunCheckpointer, config_to_json
+from cnap_jax.training.checkpoints import Checkpoint, CheckpointSettings, RunCheckpointer
 from cnap_jax.training.chunked import train_in_chunks
 from cnap_jax.training.loop import Trainer
-from cnap_jax.training.metrics_log import RunLogger, read_metrics
+from cnap_jax.training.metrics_log import RunLogger
 from cnap_jax.training.parallel import make_layout, make_mesh
 from cnap_jax.training.records import TrainState
 from cnap_jax.training.stopping import stop_requests
-
-EVAL_FILE = "eval.json"
-"""The final evaluation of a finished run."""
-PROCESSES_FILE = "processes.jsonl"
-"""A run folder's record of the training processes that trained it, one JSON line each."""
 
 
 def train_run(
@@ -62,19 +55,16 @@ def train_run(
     """
     config = trainer.config
     lanes = config.seeds_by_sampler()  # Reported apart.
-    run_dir = Path(run_dir).absolute()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    folder = RunFolder(Path(run_dir).absolute())
+    resumed_at_update = 0 if resume is None else resume.step
+    folder.create()
     if resume is None:
-        write_atomically(run_dir / "config.json", json.dumps(config_to_json(config), indent=2))
-    with (run_dir / PROCESSES_FILE).open("a") as processes:
-        processes.write(json.dumps({
-            "resumed_at_update": 0 if resume is None else resume.step, **_machine(),
-            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        }) + "\n")
+        folder.write_config(config)
+    folder.record_process(resumed_at_update)
     keys = train_keys(config)
     layout = make_layout(trainer, keys, make_mesh(devices), parallel)
-    checkpointer = RunCheckpointer(run_dir, config, settings)
-    logger = RunLogger(run_dir, config, None if resume is None else resume.step, wandb_project)
+    checkpointer = RunCheckpointer(folder.path, config, settings)
+    logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project)
     try:
         with stop_requests(time_limit) as stop:
             if resume is None:
@@ -99,31 +89,15 @@ def train_run(
         raise
     close_all((checkpointer.close, logger.close))
 
-    write_atomically(
-        run_dir / EVAL_FILE,
-        json.dumps(
-            {**{mode: summarize(r) for mode, r in returns.items()},
-             **({"lanes": {sampler: {mode: summarize(r[seeds]) for mode, r in returns.items()} for sampler, seeds in lanes.items()}}
-                if lanes else {}),
-             "train_seconds": train_seconds, "resumed_at_update": 0 if resume is None else resume.step,
-             **_machine()},
-            indent=2,
-        ),
-    )
-    metrics = read_metrics(run_dir)
+    folder.write_eval(returns, lanes, train_seconds, resumed_at_update)
+    metrics = folder.read_metrics()
     curves = curves_by_sampler(
         paper_label(config.agent.kind, config.agent.executor),
         metrics["train/env_steps"][0],
         metrics["train/episode_return"],
         lanes,
     )
-    plot_learning_curves(curves, run_dir / "learning_curve.png", title=config.env)
-    with ocp.StandardCheckpointer() as exporter:
-        exporter.save(run_dir / FINAL_PARAMS_DIR, {"params": states.params, "obs_stats": states.obs_stats}, force=True)
-    print(f"trained in {train_seconds:.1f} s; run folder: {run_dir}")
+    plot_learning_curves(curves, folder.learning_curve_path, title=config.env)
+    folder.export_params(states.params, states.obs_stats)
+    print(f"trained in {train_seconds:.1f} s; run folder: {folder.path}")
     return states, returns
-
-
-def _machine() -> dict[str, str]:
-    """What this process trains with, as eval.json and processes.jsonl record it."""
-    return {"jax": jax.__version__, "device": jax.devices()[0].device_kind}

@@ -36,8 +36,6 @@ from cnap_jax.failures import WriteFailed, first_line
 from cnap_jax.gnn_executor.processor import params_sha256
 
 CHECKPOINT_DIR = "checkpoints"
-FINAL_PARAMS_DIR = "params"
-"""Where a finished run keeps its final parameters and observation statistics (without optimizer state)."""
 SET_ASIDE_DIR = "rejected_checkpoints"
 """Where `set_aside` moves rejected steps, so that nothing written is deleted."""
 

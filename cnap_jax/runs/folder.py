@@ -1,0 +1,163 @@
+"""`RunFolder`: where the files of a run folder lie, and writing and reading them.
+
+A run folder of `python -m cnap_jax.train` holds `config.json`, `processes.jsonl`,
+`checkpoints/` (see `cnap_jax.training.checkpoints`), `metrics.csv` and `tensorboard/` (see
+`cnap_jax.training.metrics_log`), the lock `train.lock` (see `cnap_jax.runs.run_lock`), and
+once the run is finished `eval.json`, `learning_curve.png` and `params/`. The modules named
+own the formats of their parts and spell their names; `RunFolder` spells the others, and is
+what the commands go through for all of them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from cnap_jax.config import TrainConfig
+from cnap_jax.failures import write_atomically
+from cnap_jax.runs.episodes import summarize
+from cnap_jax.runs.run_lock import LOCK_FILE, hold_run_folder
+from cnap_jax.training.checkpoints import CHECKPOINT_DIR, config_from_json, config_to_json, has_checkpoint
+from cnap_jax.training.metrics_log import METRICS_FILE, read_metrics
+
+
+def _machine() -> dict[str, str]:
+    """What this process trains with, as eval.json and processes.jsonl record it."""
+    return {"jax": jax.__version__, "device": jax.devices()[0].device_kind}
+
+
+@dataclasses.dataclass(frozen=True)
+class RunFolder:
+    """A run folder: the paths of its files, and their writing and reading."""
+
+    path: Path
+    """The folder, as given (absolute or relative)."""
+
+    @property
+    def config_path(self) -> Path:
+        """The run's `TrainConfig` as JSON, written when the run starts."""
+        return self.path / "config.json"
+
+    @property
+    def processes_path(self) -> Path:
+        """One JSON line per training process of the run: a run resumed on other machines says so."""
+        return self.path / "processes.jsonl"
+
+    @property
+    def eval_path(self) -> Path:
+        """The final evaluation of a finished run."""
+        return self.path / "eval.json"
+
+    @property
+    def learning_curve_path(self) -> Path:
+        """The learning curve of a finished run (PNG)."""
+        return self.path / "learning_curve.png"
+
+    @property
+    def params_path(self) -> Path:
+        """Where a finished run keeps its final parameters and observation statistics (without optimizer state)."""
+        return self.path / "params"
+
+    @property
+    def checkpoints_path(self) -> Path:
+        """The orbax steps of the run's train state."""
+        return self.path / CHECKPOINT_DIR
+
+    @property
+    def metrics_path(self) -> Path:
+        """The metrics of every seed and update as CSV."""
+        return self.path / METRICS_FILE
+
+    def create(self) -> None:
+        """Makes the folder and those above it, if missing."""
+        self.path.mkdir(parents=True, exist_ok=True)
+
+    def remove(self) -> None:
+        """Deletes the folder and all in it, if it exists: a new run that failed before it trained, so that its name is free again."""
+        shutil.rmtree(self.path, ignore_errors=True)
+
+    def lock(self) -> contextlib.AbstractContextManager[None]:
+        """`hold_run_folder`: this process's exclusive lock on the folder for the duration of a block."""
+        return hold_run_folder(self.path)
+
+    def holds_files(self) -> bool:
+        """Whether the folder exists and holds anything but its lock file."""
+        return self.path.exists() and any(path.name != LOCK_FILE for path in self.path.iterdir())
+
+    def has_checkpoint(self, after: int = -1) -> bool:
+        """Whether it holds a complete checkpoint of an update past `after`."""
+        return has_checkpoint(self.path, after)
+
+    def is_evaluated(self) -> bool:
+        """Whether the run has finished and written its final evaluation."""
+        return self.eval_path.exists()
+
+    def write_config(self, config: TrainConfig) -> None:
+        """Writes config.json."""
+        write_atomically(self.config_path, json.dumps(config_to_json(config), indent=2))
+
+    def read_config(self) -> TrainConfig:
+        """The run's configuration.
+
+        Raises:
+          OSError, ValueError: config.json is missing or does not read as JSON.
+          CheckpointError: it names a field this version does not know.
+        """
+        return config_from_json(json.loads(self.config_path.read_text()))
+
+    def record_process(self, resumed_at_update: int) -> None:
+        """Appends this process's line to processes.jsonl: the update it starts from (0: a new run), its machine and the time."""
+        with self.processes_path.open("a") as processes:
+            processes.write(json.dumps({
+                "resumed_at_update": resumed_at_update, **_machine(),
+                "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            }) + "\n")
+
+    def read_processes(self) -> list[dict[str, Any]]:
+        """The lines of processes.jsonl, oldest first; [] for a run folder from before that file."""
+        if not self.processes_path.exists():
+            return []
+        return [json.loads(line) for line in self.processes_path.read_text().splitlines()]
+
+    def write_eval(
+        self, returns: dict[str, np.ndarray], seeds_by_sampler: dict[str, np.ndarray], train_seconds: float, resumed_at_update: int
+    ) -> None:
+        """Writes eval.json: the summaries of each mode's returns `[S, E]`, per sampler lane too, and this process's training.
+
+        Args:
+          returns: mode ("greedy", "sampled") -> evaluation returns `[S, E]`.
+          seeds_by_sampler: `TrainConfig.seeds_by_sampler()`; {} without sampler lanes.
+          train_seconds: the wall time of this process's training chunks.
+          resumed_at_update: the update this process started from; 0 for a new run.
+        """
+        lanes = {sampler: {mode: summarize(r[seeds]) for mode, r in returns.items()} for sampler, seeds in seeds_by_sampler.items()}
+        evaluation = {
+            **{mode: summarize(r) for mode, r in returns.items()},
+            **({"lanes": lanes} if lanes else {}),
+            "train_seconds": train_seconds, "resumed_at_update": resumed_at_update, **_machine(),
+        }
+        write_atomically(self.eval_path, json.dumps(evaluation, indent=2))
+
+    def read_metrics(self) -> dict[str, np.ndarray]:
+        """`metrics_log.read_metrics` of the folder: arrays `[S, U]` per metric, plus `update` `[U]`."""
+        return read_metrics(self.path)
+
+    def export_params(self, params: Any, obs_stats: Any) -> None:
+        """Writes the final parameters and observation statistics of all seeds `[S, ...]` to params/."""
+        with ocp.StandardCheckpointer() as exporter:
+            exporter.save(self.params_path, {"params": params, "obs_stats": obs_stats}, force=True)
+
+    def read_params(self, abstract_params: Any, abstract_obs_stats: Any) -> tuple[Any, Any]:
+        """The parameters and observation statistics in params/, restored to the shapes of the abstract trees given."""
+        with ocp.StandardCheckpointer() as reader:
+            saved = reader.restore(self.params_path.absolute(), {"params": abstract_params, "obs_stats": abstract_obs_stats})
+        return saved["params"], saved["obs_stats"]
