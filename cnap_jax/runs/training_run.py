@@ -7,6 +7,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.failures import close_all
 from cnap_jax.progress import phase
@@ -15,12 +16,12 @@ from cnap_jax.runs.episodes import evaluate_seeds, format_summaries
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_folder import eval_keys, train_keys
 from cnap_jax.training.checkpoints import Checkpoint, CheckpointSettings, RunCheckpointer
-from cnap_jax.training.chunked import train_in_chunks
+from cnap_jax.training.chunked import ChunkCallbacks, ChunkProgress, NonFiniteError, train_in_chunks
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.metrics_log import RunLogger
-from cnap_jax.training.parallel import make_layout, make_mesh
+from cnap_jax.training.parallel import Layout, make_layout, make_mesh
 from cnap_jax.training.records import TrainState
-from cnap_jax.training.stopping import stop_requests
+from cnap_jax.training.stopping import StopRequests, stop_if_requested, stop_requests
 
 
 def train_run(
@@ -54,7 +55,6 @@ def train_run(
       TrainingStopped: SIGTERM, SIGINT or the time limit stopped training after a checkpoint.
     """
     config = trainer.config
-    lanes = config.seeds_by_sampler()  # Reported apart.
     folder = RunFolder(Path(run_dir).absolute())
     resumed_at_update = 0 if resume is None else resume.step
     folder.create()
@@ -67,37 +67,84 @@ def train_run(
     logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project)
     try:
         with stop_requests(time_limit) as stop:
-            if resume is None:
-                init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
-                with phase("compiling and running the initialization"):
-                    states = jax.block_until_ready(init(keys))
-                checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
-            else:
-                states = jax.device_put(resume.state, layout.states)
-            states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger, layout, stop)
-
-        eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
-        returns = evaluate_seeds(
-            trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config,
-            show_progress=True,
-        )
-        for mode, mode_returns in returns.items():
-            print("\n".join(format_summaries(config, mode, mode_returns)))
+            states = _initial_states(trainer, keys, layout, checkpointer, resume)
+            states, train_seconds = _train(trainer, states, layout, checkpointer, logger, stop)
+        returns = _evaluate(trainer, states)
         logger.log_eval(returns, config.ppo.num_updates)
     except BaseException as error:
         close_all((checkpointer.close, logger.close), error)
         raise
     close_all((checkpointer.close, logger.close))
 
-    folder.write_eval(returns, lanes, train_seconds, resumed_at_update)
+    folder.write_eval(returns, config.seeds_by_sampler(), train_seconds, resumed_at_update)
+    _plot_learning_curve(folder, config)
+    folder.export_params(states.params, states.obs_stats)
+    print(f"trained in {train_seconds:.1f} s; run folder: {folder.path}")
+    return states, returns
+
+
+def _initial_states(
+    trainer: Trainer, keys: jax.Array, layout: Layout, checkpointer: RunCheckpointer, resume: Checkpoint | None
+) -> TrainState:
+    """The train states of all seeds `[S, ...]` to train from, laid out by `layout`: `resume`'s, or new ones, checkpointed as update 0."""
+    if resume is not None:
+        return jax.device_put(resume.state, layout.states)
+    init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
+    with phase("compiling and running the initialization"):
+        states = jax.block_until_ready(init(keys))
+    checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
+    return states
+
+
+def _train(
+    trainer: Trainer, states: TrainState, layout: Layout, checkpointer: RunCheckpointer, logger: RunLogger, stop: StopRequests
+) -> tuple[TrainState, float]:
+    """`train_in_chunks` with the command's callbacks: checkpoints, metrics, a progress bar and stop requests.
+
+    Raises:
+      NonFiniteError: the NaN guard stopped training; the message names the last good checkpoint.
+      TrainingStopped: `stop` asked training to stop; the states were checkpointed.
+    """
+    with ChunkProgress(trainer.config) as progress:
+
+        def on_chunk(first_update: int, metrics: dict[str, np.ndarray], seconds: float) -> None:
+            progress.report_chunk(first_update, seconds)
+            logger.log_updates(metrics, first_update)
+
+        callbacks = ChunkCallbacks(
+            at_boundary=lambda states, next_chunk_seconds: stop_if_requested(stop, next_chunk_seconds, states, checkpointer),
+            on_compiled=progress.start,
+            on_chunk=on_chunk,
+            on_checkpoint=checkpointer.save,
+            on_progress=progress.advance,
+        )
+        try:
+            return train_in_chunks(trainer, states, layout, checkpointer.settings.every, callbacks)
+        except NonFiniteError as error:
+            last_good = checkpointer.latest_step()
+            kept = f"checkpoint {checkpointer.step_path(last_good)}" if last_good is not None else "no checkpoint"
+            raise NonFiniteError(f"{error}; training stopped. The last good {kept} is left in place.") from error
+
+
+def _evaluate(trainer: Trainer, states: TrainState) -> dict[str, np.ndarray]:
+    """The final evaluation's returns `[S, E]` of each mode, printed as one summary line each."""
+    config = trainer.config
+    eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
+    returns = evaluate_seeds(
+        trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config, show_progress=True,
+    )
+    for mode, mode_returns in returns.items():
+        print("\n".join(format_summaries(config, mode, mode_returns)))
+    return returns
+
+
+def _plot_learning_curve(folder: RunFolder, config: TrainConfig) -> None:
+    """Draws the run's learning curve from its metrics, one curve per sampler lane, to learning_curve.png."""
     metrics = folder.read_metrics()
     curves = curves_by_sampler(
         paper_label(config.agent.kind, config.agent.executor),
         metrics["train/env_steps"][0],
         metrics["train/episode_return"],
-        lanes,
+        config.seeds_by_sampler(),
     )
     plot_learning_curves(curves, folder.learning_curve_path, title=config.env)
-    folder.export_params(states.params, states.obs_stats)
-    print(f"trained in {train_seconds:.1f} s; run folder: {folder.path}")
-    return states, returns

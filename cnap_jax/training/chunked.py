@@ -1,7 +1,8 @@
-"""Training in jitted chunks between checkpoints: `train_in_chunks`, with its NaN guard and progress bar."""
+"""Training in jitted chunks between checkpoints: `train_in_chunks`, with its NaN guard and callbacks, and the command's progress bar."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -14,13 +15,10 @@ import tqdm
 
 from cnap_jax.config import TrainConfig
 from cnap_jax.progress import format_duration, phase
-from cnap_jax.training.checkpoints import RunCheckpointer
 from cnap_jax.training.loop import Trainer
-from cnap_jax.training.metrics_log import RunLogger
 from cnap_jax.training.parallel import Layout
 from cnap_jax.training.records import TrainState
 from cnap_jax.training.seeds import vmap_seeds
-from cnap_jax.training.stopping import StopRequests, stop_if_requested
 
 
 class NonFiniteError(RuntimeError):
@@ -104,67 +102,108 @@ def _estimate(config: TrainConfig, chunk: int, chunk_seconds: float, remaining_u
     )
 
 
+def _ignore(*args: object) -> None:
+    """A callback that does nothing."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ChunkCallbacks:
+    """What `train_in_chunks` calls as it trains, in the style of brax's `progress_fn`; each does nothing by default."""
+
+    at_boundary: Callable[[TrainState, float], None] = _ignore
+    """`(states, next_chunk_seconds)` before compiling, before each chunk and after the last, with the seconds the next chunk is expected to take (0.0 before the first and after the last); what it raises ends training there."""
+    on_compiled: Callable[[int, int], None] = _ignore
+    """`(start_update, chunk)` once the chunk program is compiled, before the first chunk: the update training starts from and the updates per chunk."""
+    on_chunk: Callable[[int, dict[str, np.ndarray], float], None] = _ignore
+    """`(first_update, metrics, seconds)` after each chunk, before the NaN guard checks it: its first update (1-based), its metrics `[S, chunk]` and its wall time."""
+    on_checkpoint: Callable[[TrainState], None] = _ignore
+    """`(states)` every `checkpoint_every` updates and after the last, once the NaN guard has passed the chunk."""
+    on_progress: Callable[[int, dict[str, np.ndarray]], None] = _ignore
+    """`(last_update, metrics)` after each chunk that the NaN guard passed (and `on_checkpoint`, when due): the update reached and the chunk's metrics."""
+
+
 def train_in_chunks(
-    trainer: Trainer,
-    states: TrainState,
-    checkpointer: RunCheckpointer,
-    logger: RunLogger,
-    layout: Layout,
-    stop: StopRequests | None = None,
+    trainer: Trainer, states: TrainState, layout: Layout, checkpoint_every: int, callbacks: ChunkCallbacks | None = None
 ) -> tuple[TrainState, float]:
     """Trains all seeds from their current update to the end in jitted chunks, laid out by `layout`.
 
-    Between chunks it logs the chunk's metrics, checks losses, gradients and parameters
-    for NaN and inf, reports return and steps/s, and checkpoints every
-    `checkpointer.settings.every` updates and after the last. Before compiling, before each
-    chunk and after the last, it stops if `stop` asks it to (see `stop_if_requested`).
+    The chunks end on every multiple of `checkpoint_every` (see `chunk_size`). After each one
+    the NaN guard checks its losses, gradients and parameters for NaN and inf. Logging,
+    checkpoints, progress and stop requests are the callers', through `callbacks`.
 
     Returns:
       The final states and the wall time of the chunks.
 
     Raises:
-      NonFiniteError: a chunk produced a non-finite loss, gradient or parameter; nothing of
-        it was checkpointed.
-      TrainingStopped: `stop` asked training to stop; the states were checkpointed.
+      NonFiniteError: a chunk produced a non-finite loss, gradient or parameter; the message
+        names the update, the quantities and the seeds, and `on_checkpoint` was not called on it.
+      Whatever `callbacks.at_boundary` raises to stop training.
     """
-    stop = stop or StopRequests()
-    config = trainer.config
-    num_updates = config.ppo.num_updates
+    callbacks = callbacks or ChunkCallbacks()
+    num_updates = trainer.config.ppo.num_updates
     start = int(np.asarray(states.update).flat[0])
-    every = checkpointer.settings.every
-    chunk = chunk_size(num_updates, every, start)
+    chunk = chunk_size(num_updates, checkpoint_every, start)
 
-    stop_if_requested(stop, 0.0, states, checkpointer)  # Before a compilation that may take minutes.
+    callbacks.at_boundary(states, 0.0)  # Before a compilation that may take minutes.
     run_chunk = compile_chunk(trainer, states, layout, chunk)
+    callbacks.on_compiled(start, chunk)
     elapsed = chunk_seconds = 0.0
-    bar = tqdm.tqdm(
-        total=num_updates * config.ppo.batch_size,
-        initial=start * config.ppo.batch_size,
-        unit="step",
-        unit_scale=True,
-        desc="train",
-    )
-    with bar:
-        for first in range(start, num_updates, chunk):
-            stop_if_requested(stop, chunk_seconds, states, checkpointer)
-            chunk_start = time.perf_counter()
-            states, metrics, params_finite = run_chunk(states)
-            metrics, params_finite = jax.device_get((metrics, params_finite))
-            chunk_seconds = time.perf_counter() - chunk_start
-            elapsed += chunk_seconds
-            if first == start:
-                bar.write(_estimate(config, chunk, chunk_seconds, num_updates - start))
-            logger.log_updates(metrics, first + 1)
-            problem = find_non_finite(metrics, params_finite, first + 1)
-            if problem is not None:
-                last_good = checkpointer.latest_step()
-                kept = f"checkpoint {checkpointer.step_path(last_good)}" if last_good is not None else "no checkpoint"
-                raise NonFiniteError(f"{problem}; training stopped. The last good {kept} is left in place.")
-            last = first + chunk
-            if last % every == 0 or last == num_updates:
-                checkpointer.save(states)
-            returns = metrics["train/episode_return"]
-            bar.set_postfix(episode_return=f"{np.nanmean(returns):.2f}" if np.isfinite(returns).any() else "n/a")
-            bar.update(chunk * config.ppo.batch_size)
-    stop_if_requested(stop, 0.0, states, checkpointer)
+    for first in range(start, num_updates, chunk):
+        callbacks.at_boundary(states, chunk_seconds)
+        chunk_start = time.perf_counter()
+        states, metrics, params_finite = run_chunk(states)
+        metrics, params_finite = jax.device_get((metrics, params_finite))
+        chunk_seconds = time.perf_counter() - chunk_start
+        elapsed += chunk_seconds
+        callbacks.on_chunk(first + 1, metrics, chunk_seconds)
+        problem = find_non_finite(metrics, params_finite, first + 1)
+        if problem is not None:
+            raise NonFiniteError(problem)
+        last = first + chunk
+        if last % checkpoint_every == 0 or last == num_updates:
+            callbacks.on_checkpoint(states)
+        callbacks.on_progress(last, metrics)
+    callbacks.at_boundary(states, 0.0)
     return states, elapsed
+
+
+class ChunkProgress:
+    """The command's report of `train_in_chunks`: a progress bar of environment steps and, after the first chunk, an estimate.
+
+    The bar starts once the chunk program is compiled, so that its rate and ETA are those of
+    training. Use it as a context manager around training, which closes the bar however
+    training ends; `start` is an `on_compiled`, `advance` an `on_progress`, and an `on_chunk`
+    calls `report_chunk`.
+    """
+
+    def __init__(self, config: TrainConfig):
+        self._config = config
+        self._bar: tqdm.tqdm | None = None
+        self._start = self._chunk = 0
+
+    def __enter__(self) -> ChunkProgress:
+        return self
+
+    def __exit__(self, *exception: object) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+    def start(self, start_update: int, chunk: int) -> None:
+        """`on_compiled`: shows the bar at `start_update`."""
+        self._start, self._chunk = start_update, chunk
+        batch_size = self._config.ppo.batch_size
+        self._bar = tqdm.tqdm(
+            total=self._config.ppo.num_updates * batch_size, initial=start_update * batch_size, unit="step", unit_scale=True,
+            desc="train",
+        )
+
+    def report_chunk(self, first_update: int, seconds: float) -> None:
+        """Part of `on_chunk`: after the first chunk, prints its speed and the training time it predicts."""
+        if first_update == self._start + 1:
+            self._bar.write(_estimate(self._config, self._chunk, seconds, self._config.ppo.num_updates - self._start))
+
+    def advance(self, last_update: int, metrics: dict[str, np.ndarray]) -> None:
+        """`on_progress`: moves the bar to `last_update` and shows the chunk's mean episode return."""
+        returns = metrics["train/episode_return"]
+        self._bar.set_postfix(episode_return=f"{np.nanmean(returns):.2f}" if np.isfinite(returns).any() else "n/a")
+        self._bar.update(last_update * self._config.ppo.batch_size - self._bar.n)
