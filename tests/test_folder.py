@@ -1,0 +1,62 @@
+"""`cnap_jax.runs.folder.RunFolder`: what it writes reads back, and the lock file alone is not a run."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from cnap_jax.config import preset
+from cnap_jax.runs.folder import RunFolder
+from cnap_jax.runs.run_lock import LOCK_FILE
+
+
+def test_config_and_processes_read_back_as_written(tmp_path):
+    folder = RunFolder(tmp_path / "run")
+    assert folder.read_processes() == [], "a folder from before processes.jsonl has no processes"
+    folder.create()
+    config = preset("mountaincar")
+    folder.write_config(config)
+    assert folder.read_config() == config
+    assert not list(folder.path.glob("*.tmp")), "the atomic write leaves no temporary file"
+    folder.record_process(0)
+    folder.record_process(6)
+    processes = folder.read_processes()
+    assert [process["resumed_at_update"] for process in processes] == [0, 6]
+    assert all(process["device"] == jax.devices()[0].device_kind for process in processes)
+    assert list(processes[0]) == ["resumed_at_update", "jax", "device", "started"]
+
+
+@pytest.mark.parametrize("lanes", [{}, {"uniform": np.array([0, 1]), "reuse_policy": np.array([2, 3])}], ids=["one-run", "lanes"])
+def test_eval_json_summarizes_every_mode_and_lane(tmp_path, lanes):
+    folder = RunFolder(tmp_path)
+    returns = {"greedy": np.arange(8.0).reshape(4, 2), "sampled": np.ones((4, 2))}
+    folder.write_eval(returns, lanes, train_seconds=1.5, resumed_at_update=4)
+    evaluation = json.loads(folder.eval_path.read_text())
+    assert folder.is_evaluated()
+    assert list(evaluation) == ["greedy", "sampled", *(["lanes"] if lanes else []), "train_seconds", "resumed_at_update", "jax", "device"]
+    assert evaluation["greedy"] == {"mean": 3.5, "std": pytest.approx(np.arange(8.0).std()), "std_over_seeds": pytest.approx(np.std([0.5, 2.5, 4.5, 6.5])), "episodes": 8}
+    if lanes:
+        assert evaluation["lanes"]["reuse_policy"]["greedy"]["mean"] == 5.5
+    assert (evaluation["train_seconds"], evaluation["resumed_at_update"]) == (1.5, 4)
+
+
+def test_a_folder_with_only_its_lock_holds_no_files(tmp_path):
+    folder = RunFolder(tmp_path / "run")
+    assert not folder.holds_files() and not folder.has_checkpoint()
+    with folder.lock():
+        assert (folder.path / LOCK_FILE).exists() and not folder.holds_files()
+        folder.metrics_path.write_text("seed,update\n")
+        assert folder.holds_files()
+    folder.remove()
+    assert not folder.path.exists()
+
+
+def test_final_params_read_back_as_exported(tmp_path):
+    folder = RunFolder(tmp_path)
+    params, obs_stats = {"dense": np.arange(6.0, dtype=np.float32).reshape(2, 3)}, {"mean": np.zeros((2, 4), np.float32)}
+    folder.export_params(params, obs_stats)
+    abstract = jax.tree.map(lambda leaf: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype), (params, obs_stats))
+    restored_params, restored_obs_stats = folder.read_params(*abstract)
+    np.testing.assert_array_equal(restored_params["dense"], params["dense"])
+    np.testing.assert_array_equal(restored_obs_stats["mean"], obs_stats["mean"])
