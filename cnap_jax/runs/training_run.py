@@ -2,33 +2,26 @@
 
 from __future__ import annotations
 
-import json
-import os
-import time
 from pathlib import Path
 
 import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
+from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.failures import close_all
 from cnap_jax.progress import phase
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
-from cnap_jax.runs.episodes import evaluate_seeds, format_summaries, summarize
+from cnap_jax.runs.episodes import evaluate_seeds, format_summaries
+from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_folder import eval_keys, train_keys
-from cnap_jax.training.checkpoints import FINAL_PARAMS_DIR, Checkpoint, CheckpointSettings, RunCheckpointer, config_to_json
-from cnap_jax.training.chunked import train_in_chunks
+from cnap_jax.training.checkpoints import Checkpoint, CheckpointSettings, RunCheckpointer
+from cnap_jax.training.chunked import ChunkCallbacks, ChunkProgress, NonFiniteError, train_in_chunks
 from cnap_jax.training.loop import Trainer
-from cnap_jax.training.metrics_log import RunLogger, read_metrics
-from cnap_jax.training.parallel import make_layout, make_mesh
+from cnap_jax.training.metrics_log import RunLogger
+from cnap_jax.training.parallel import Layout, make_layout, make_mesh
 from cnap_jax.training.records import TrainState
-from cnap_jax.training.stopping import stop_requests
-
-EVAL_FILE = "eval.json"
-"""The final evaluation of a finished run."""
-PROCESSES_FILE = "processes.jsonl"
-"""A run folder's record of the training processes that trained it, one JSON line each."""
+from cnap_jax.training.stopping import StopRequests, stop_if_requested, stop_requests
 
 
 def train_run(
@@ -62,75 +55,96 @@ def train_run(
       TrainingStopped: SIGTERM, SIGINT or the time limit stopped training after a checkpoint.
     """
     config = trainer.config
-    lanes = config.seeds_by_sampler()  # Reported apart.
-    run_dir = Path(run_dir).absolute()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    folder = RunFolder(Path(run_dir).absolute())
+    resumed_at_update = 0 if resume is None else resume.step
+    folder.create()
     if resume is None:
-        _write_atomically(run_dir / "config.json", json.dumps(config_to_json(config), indent=2))
-    with (run_dir / PROCESSES_FILE).open("a") as processes:
-        processes.write(json.dumps({
-            "resumed_at_update": 0 if resume is None else resume.step, **_machine(),
-            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        }) + "\n")
+        folder.write_config(config)
+    folder.record_process(resumed_at_update)
     keys = train_keys(config)
     layout = make_layout(trainer, keys, make_mesh(devices), parallel)
-    checkpointer = RunCheckpointer(run_dir, config, settings)
-    logger = RunLogger(run_dir, config, None if resume is None else resume.step, wandb_project)
+    checkpointer = RunCheckpointer(folder.path, config, settings)
+    logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project)
     try:
         with stop_requests(time_limit) as stop:
-            if resume is None:
-                init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
-                with phase("compiling and running the initialization"):
-                    states = jax.block_until_ready(init(keys))
-                checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
-            else:
-                states = jax.device_put(resume.state, layout.states)
-            states, train_seconds = train_in_chunks(trainer, states, checkpointer, logger, layout, stop)
-
-        eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
-        returns = evaluate_seeds(
-            trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config,
-            show_progress=True,
-        )
-        for mode, mode_returns in returns.items():
-            print("\n".join(format_summaries(config, mode, mode_returns)))
+            states = _initial_states(trainer, keys, layout, checkpointer, resume)
+            states, train_seconds = _train(trainer, states, layout, checkpointer, logger, stop)
+        returns = _evaluate(trainer, states)
         logger.log_eval(returns, config.ppo.num_updates)
     except BaseException as error:
         close_all((checkpointer.close, logger.close), error)
         raise
     close_all((checkpointer.close, logger.close))
 
-    _write_atomically(
-        run_dir / EVAL_FILE,
-        json.dumps(
-            {**{mode: summarize(r) for mode, r in returns.items()},
-             **({"lanes": {sampler: {mode: summarize(r[seeds]) for mode, r in returns.items()} for sampler, seeds in lanes.items()}}
-                if lanes else {}),
-             "train_seconds": train_seconds, "resumed_at_update": 0 if resume is None else resume.step,
-             **_machine()},
-            indent=2,
-        ),
+    folder.write_eval(returns, config.seeds_by_sampler(), train_seconds, resumed_at_update)
+    _plot_learning_curve(folder, config)
+    folder.export_params(states.params, states.obs_stats)
+    print(f"trained in {train_seconds:.1f} s; run folder: {folder.path}")
+    return states, returns
+
+
+def _initial_states(
+    trainer: Trainer, keys: jax.Array, layout: Layout, checkpointer: RunCheckpointer, resume: Checkpoint | None
+) -> TrainState:
+    """The train states of all seeds `[S, ...]` to train from, laid out by `layout`: `resume`'s, or new ones, checkpointed as update 0."""
+    if resume is not None:
+        return jax.device_put(resume.state, layout.states)
+    init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
+    with phase("compiling and running the initialization"):
+        states = jax.block_until_ready(init(keys))
+    checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
+    return states
+
+
+def _train(
+    trainer: Trainer, states: TrainState, layout: Layout, checkpointer: RunCheckpointer, logger: RunLogger, stop: StopRequests
+) -> tuple[TrainState, float]:
+    """`train_in_chunks` with the command's callbacks: checkpoints, metrics, a progress bar and stop requests.
+
+    Raises:
+      NonFiniteError: the NaN guard stopped training; the message names the last good checkpoint.
+      TrainingStopped: `stop` asked training to stop; the states were checkpointed.
+    """
+    with ChunkProgress(trainer.config) as progress:
+
+        def on_chunk(first_update: int, metrics: dict[str, np.ndarray], seconds: float) -> None:
+            progress.report_chunk(first_update, seconds)
+            logger.log_updates(metrics, first_update)
+
+        callbacks = ChunkCallbacks(
+            at_boundary=lambda states, next_chunk_seconds: stop_if_requested(stop, next_chunk_seconds, states, checkpointer),
+            on_compiled=progress.start,
+            on_chunk=on_chunk,
+            on_checkpoint=checkpointer.save,
+            on_progress=progress.advance,
+        )
+        try:
+            return train_in_chunks(trainer, states, layout, checkpointer.settings.every, callbacks)
+        except NonFiniteError as error:
+            last_good = checkpointer.latest_step()
+            kept = f"checkpoint {checkpointer.step_path(last_good)}" if last_good is not None else "no checkpoint"
+            raise NonFiniteError(f"{error}; training stopped. The last good {kept} is left in place.") from error
+
+
+def _evaluate(trainer: Trainer, states: TrainState) -> dict[str, np.ndarray]:
+    """The final evaluation's returns `[S, E]` of each mode, printed as one summary line each."""
+    config = trainer.config
+    eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
+    returns = evaluate_seeds(
+        trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config, show_progress=True,
     )
-    metrics = read_metrics(run_dir)
+    for mode, mode_returns in returns.items():
+        print("\n".join(format_summaries(config, mode, mode_returns)))
+    return returns
+
+
+def _plot_learning_curve(folder: RunFolder, config: TrainConfig) -> None:
+    """Draws the run's learning curve from its metrics, one curve per sampler lane, to learning_curve.png."""
+    metrics = folder.read_metrics()
     curves = curves_by_sampler(
         paper_label(config.agent.kind, config.agent.executor),
         metrics["train/env_steps"][0],
         metrics["train/episode_return"],
-        lanes,
+        config.seeds_by_sampler(),
     )
-    plot_learning_curves(curves, run_dir / "learning_curve.png", title=config.env)
-    with ocp.StandardCheckpointer() as exporter:
-        exporter.save(run_dir / FINAL_PARAMS_DIR, {"params": states.params, "obs_stats": states.obs_stats}, force=True)
-    print(f"trained in {train_seconds:.1f} s; run folder: {run_dir}")
-    return states, returns
-
-
-def _machine() -> dict[str, str]:
-    """What this process trains with, as eval.json and processes.jsonl record it."""
-    return {"jax": jax.__version__, "device": jax.devices()[0].device_kind}
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    temporary = path.with_name(path.name + ".tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
+    plot_learning_curves(curves, folder.learning_curve_path, title=config.env)
