@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -36,7 +37,7 @@ from cnap_jax.envs import make_env
 from cnap_jax.runs.episodes import evaluate_seeds
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.runs.run_folder import eval_keys, train_keys
-from cnap_jax.training.loop import make_train
+from cnap_jax.training.loop import jit_train_seeds, make_train
 from cnap_jax.training.seeds import vmap_seeds
 from cnap_jax.training.transition_warmup import PretrainedTransition
 
@@ -188,6 +189,8 @@ class Measure(Settings):
     """Skip CNAP variants whose expand-all tree has more leaves (bins^steps) than this; None runs all."""
     results_dir: Path = RESULTS
     """Folder of `mountaincar_rows.json` (rows measured so far, continued)."""
+    compilation_cache: Path | None = Path(__file__).parent / "runs" / "jax_cache"
+    """JAX's persistent compilation cache (unless JAX_COMPILATION_CACHE_DIR names one): CNAP-B's and CNAP-R's rows share their training program, and a rerun reads every program back; None: off."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,7 +250,7 @@ def measure(variant: Variant, settings: Settings, pretrained: dict[tuple, Pretra
         if pretraining not in pretrained:
             pretrained[pretraining] = jax.jit(vmap_seeds(trainer.pretrained))(keys)
         shared = pretrained[pretraining]
-    states, metrics = jax.jit(trainer.train_seeds)(keys, shared)
+    states, metrics = jit_train_seeds(trainer)(keys, shared)
     training_returns = jax.device_get(metrics["train/episode_return"])  # [S, 20]
     returns = evaluate_seeds(
         trainer.agent, states.params, states.obs_stats, eval_keys(config),
@@ -298,6 +301,8 @@ def run_measure(args: Measure) -> None:
     saved_settings, rows = load_store(args.results_dir)
     if saved_settings and saved_settings != settings:
         raise SystemExit(f"error: {store} holds rows measured with {saved_settings}, not {settings}; choose another --results-dir.")
+    if args.compilation_cache is not None and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+        jax.config.update("jax_compilation_cache_dir", str(args.compilation_cache))
     pretrained: dict[tuple, PretrainedTransition] = {}
     code = code_version()  # Before the first row rewrites the tracked results.
     start = time.perf_counter()

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cnap_jax.config import MUJOCO_ENVS, AgentConfig, PPOConfig, TrainConfig, preset
-from cnap_jax.training.loop import bootstrap_values, make_batch, make_train, rollout_step, train_iteration
+from cnap_jax.training.loop import bootstrap_values, jit_train_seeds, make_batch, make_train, rollout_step, train_iteration
 from cnap_jax.training.seeds import vmap_seeds
 
 
@@ -165,3 +165,15 @@ def test_baseline_learns_to_save_action_cost_on_mountaincar():
     first, last = returns[:, 0], returns[:, -1]
     assert (first < -25).all(), first
     assert (last > -8).all(), last
+
+
+def test_cnap_b_and_cnap_r_lower_to_one_program():
+    """`jit_train_seeds` passes the executor's weights as an argument, so rows that differ only in them share a compilation."""
+    def lowered(executor: str) -> str:
+        config = tiny_config()
+        config = dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="cnap", executor=executor))
+        program = jit_train_seeds(make_train(config))  # a partial of the jitted function, its first argument the weights
+        return program.func.lower(*program.args, jax.random.split(jax.random.PRNGKey(0), 2), None).as_text()
+
+    binary, erdos_renyi = lowered("binary"), lowered("erdos_renyi")
+    assert binary == erdos_renyi

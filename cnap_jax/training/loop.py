@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -22,6 +23,7 @@ import jax.numpy as jnp
 import optax
 
 from cnap_jax.agents import distributions
+from cnap_jax.agents.cnap import CNAPAgent
 from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.agents.factory import make_agent
 from cnap_jax.agents.networks import Agent, Params
@@ -352,6 +354,22 @@ class Trainer:
     def train_seeds(self, keys: jax.Array, pretrained: PretrainedTransition | None = None) -> tuple[TrainState, Metrics]:
         """`train` of every seed `keys [S, 2]` in one program, each in its lane (see `lanes`)."""
         return vmap_seeds(self.train)(keys, pretrained, self.lanes(keys.shape[0]))
+
+
+def jit_train_seeds(trainer: Trainer) -> Callable[[jax.Array, PretrainedTransition | None], tuple[TrainState, Metrics]]:
+    """`jax.jit(trainer.train_seeds)`, with CNAP's frozen executor weights as an argument rather than constants.
+
+    Trainers that differ only in their executor's weights (CNAP-B and CNAP-R) then lower to one
+    program, so that with JAX's persistent compilation cache on it compiles once.
+    """
+    if not isinstance(trainer.agent, CNAPAgent):
+        return jax.jit(trainer.train_seeds)
+
+    def train_seeds(processor_params, keys, pretrained):
+        agent = dataclasses.replace(trainer.agent, processor_params=processor_params)
+        return dataclasses.replace(trainer, agent=agent).train_seeds(keys, pretrained)
+
+    return functools.partial(jax.jit(train_seeds), trainer.agent.processor_params)
 
 
 def make_train(config: TrainConfig) -> Trainer:
