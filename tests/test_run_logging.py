@@ -96,4 +96,5 @@ def test_cnap_metrics_reach_tensorboard_and_csv(tmp_path, monkeypatch):
     assert cnap_keys <= set(read_metrics(tmp_path / "run"))
     scalars = read_scalars(tmp_path / "run" / "tensorboard" / "seed_0")
     assert all(sorted(scalars[key]) == [16, 32] for key in cnap_keys)
-    assert dataclasses.asdict(config) == json.loads((tmp_path / "run" / "config.json").read_text())
+    # JSON has lists, not tuples (agent.lane_samplers).
+    assert json.loads(json.dumps(dataclasses.asdict(config))) == json.loads((tmp_path / "run" / "config.json").read_text())
