@@ -281,7 +281,7 @@ def _ppo_checks(ppo: PPOConfig) -> list[Check]:
         (ppo.num_epochs >= 1, f"ppo.num_epochs must be positive; got {ppo.num_epochs}."),
         (ppo.num_minibatches >= 1, f"ppo.num_minibatches must be positive; got {ppo.num_minibatches}."),
         (
-            ppo.batch_size % ppo.num_minibatches == 0,
+            ppo.num_minibatches >= 1 and ppo.batch_size % ppo.num_minibatches == 0,
             f"ppo.num_minibatches ({ppo.num_minibatches}) must divide the rollout batch "
             f"num_envs * unroll_length = {ppo.batch_size}.",
         ),

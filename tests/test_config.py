@@ -35,6 +35,7 @@ def with_ppo(**changes):
         (lambda: dataclasses.replace(preset("mountaincar"), agent=dataclasses.replace(preset("mountaincar").agent, num_bins=1)), "agent.num_bins"),
         (lambda: with_ppo(learning_rate=-1e-3), "ppo.learning_rate"),
         (lambda: with_ppo(num_minibatches=7), "ppo.num_minibatches"),
+        (lambda: with_ppo(num_minibatches=0), "ppo.num_minibatches"),
         (lambda: with_ppo(total_steps=10), "ppo.total_steps"),
         (lambda: with_ppo(gamma=1.5), "ppo.gamma"),
         (lambda: dataclasses.replace(preset("mountaincar"), env="cartpole"), "env"),
