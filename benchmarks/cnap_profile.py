@@ -29,6 +29,7 @@ import numpy as np
 import tyro
 from throughput import benchmark_config
 
+from cnap_jax.agents import acting
 from cnap_jax.agents.cnap import CNAPNetwork, execute_tree
 from cnap_jax.training.loop import make_train, minibatch_step
 from cnap_jax.training.records import Batch, OptimizationState
@@ -100,7 +101,7 @@ def minibatch(trainer, params, size: int, key: jax.Array) -> Batch:
     obs_key, agent_key, bins_key = jax.random.split(key, 3)
     observation_size, action_dim = trainer.env.observation_size, trainer.env.action_spec.dim
     obs = jax.random.normal(obs_key, (size, observation_size))
-    bins = jax.random.randint(bins_key, (size, action_dim), 0, trainer.config.agent.num_bins)
+    bins = jax.random.randint(bins_key, (size, action_dim), 0, trainer.agent.num_bins)
     zeros = jnp.zeros((size,))
     return Batch(obs=obs, agent_key=jax.random.split(agent_key, size), bins=bins, log_prob=zeros, value=zeros,
                  next_obs=obs, advantage=jax.random.normal(key, (size,)), target=zeros)
@@ -112,7 +113,7 @@ def profile_agent(trainer, args: Args) -> dict:
     params = agent.init(jax.random.PRNGKey(0), trainer.env.observation_size)
     batch = minibatch(trainer, params, config.ppo.minibatch_size, jax.random.PRNGKey(1))
     rollout_obs, rollout_keys = batch.obs[: args.num_envs], batch.agent_key[: args.num_envs]
-    forward = jax.jit(jax.vmap(agent.apply, in_axes=(None, 0, 0)))
+    forward = jax.jit(functools.partial(acting.batched_apply, agent))
     step = jax.jit(functools.partial(minibatch_step, agent=agent, optimizer=trainer.optimizer, config=config))
     optimization = OptimizationState(params=params, opt_state=trainer.optimizer.init(params), key=jax.random.PRNGKey(2))
     result = {

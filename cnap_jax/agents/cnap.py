@@ -307,6 +307,11 @@ class CNAPAgent:
     transition_hinge: float
     transition_sigma: float
 
+    @property
+    def num_bins(self) -> int:
+        """N, bins per action dimension (the network's tree's)."""
+        return self.network.tree.num_bins
+
     def init(self, key: jax.Array, observation_size: int, lane: jax.Array | int = 0) -> Params:
         """Parameters that plan with sampler `network.tree.samplers[lane]`."""
         params_key, tree_key = jax.random.split(key)
@@ -336,7 +341,7 @@ class CNAPAgent:
         Negatives are the minibatch's own observations, shuffled, so their embeddings are
         the shuffled z(s).
         """
-        one_hots = jax.nn.one_hot(bins, self.network.tree.num_bins, dtype=jnp.float32)
+        one_hots = jax.nn.one_hot(bins, self.num_bins, dtype=jnp.float32)
         embed = functools.partial(self.network.apply, params, method=CNAPNetwork.transition_embeddings)
         z, predicted, next_z = jax.vmap(embed)(obs, one_hots, next_obs)
         negative_z = z[jax.random.permutation(key, obs.shape[0])]

@@ -7,7 +7,7 @@ An agent is a pair of pure functions over one unbatched observation, vmapped by 
 * `apply(params, obs [O], key) -> AgentOutput(logits [D, N], value [], aux)`
 
 plus `auxiliary_loss`, a term added to the PPO loss (CNAP's transition model loss; zero
-for the baseline). `key` is the per-transition randomness an agent may use to act (CNAP
+for the baseline), and `num_bins`, N, with which `acting` decodes the policy's bins. `key` is the per-transition randomness an agent may use to act (CNAP
 samples its planning tree with it); the loop stores it so that the update evaluates
 exactly the network that acted.
 """
@@ -44,6 +44,11 @@ class AgentOutput:
 
 class Agent(Protocol):
     """The interface shared by the PPO Baseline and CNAP."""
+
+    @property
+    def num_bins(self) -> int:
+        """N, bins per action dimension: the last axis of the logits, and the bins `acting` decodes to actions."""
+        ...
 
     def init(self, key: jax.Array, observation_size: int, lane: jax.Array | int = 0) -> Params: ...
 

@@ -10,8 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 
-from cnap_jax.agents import distributions
-from cnap_jax.agents.discretization import bins_to_actions
+from cnap_jax.agents import acting
 from cnap_jax.agents.networks import Agent, Params
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import VectorEnv
@@ -31,17 +30,10 @@ def act(
     config: TrainConfig,
     greedy: bool | jax.Array,
 ) -> jax.Array:
-    """Continuous actions `[B, D]` for raw observations `[B, O]`; `greedy` may be traced."""
+    """Continuous actions `[B, D]` for raw observations `[B, O]` (`acting.act` after normalizing them); `greedy` may be traced."""
     agent_key, sample_key = jax.random.split(key)
     obs = normalize_observations(obs_stats, obs, config.normalization)
-    batch = obs.shape[0]
-    output = jax.vmap(agent.apply, in_axes=(None, 0, 0))(params, obs, jax.random.split(agent_key, batch))
-    bins = jnp.where(
-        greedy,
-        jax.vmap(distributions.mode)(output.logits),
-        jax.vmap(distributions.sample)(jax.random.split(sample_key, batch), output.logits),
-    )
-    return bins_to_actions(bins, env.action_spec.low, env.action_spec.high, config.agent.num_bins)
+    return acting.act(agent, params, obs, agent_key, sample_key, action_spec=env.action_spec, greedy=greedy).actions
 
 
 def evaluate(

@@ -21,8 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from cnap_jax.agents import distributions
-from cnap_jax.agents.discretization import bins_to_actions
+from cnap_jax.agents import acting, distributions
 from cnap_jax.agents.factory import make_agent
 from cnap_jax.agents.networks import Agent, Params
 from cnap_jax.config import ConfigError, TrainConfig, seed_lanes, validate
@@ -51,18 +50,11 @@ def rollout_step(
     state: TrainState, _: Any, *, agent: Agent, env: VectorEnv, config: TrainConfig
 ) -> tuple[TrainState, RolloutStep]:
     """Acts in every env once and records the transition."""
-    num_envs = env.num_envs
     key, act_key, sample_key = jax.random.split(state.key, 3)
-    batched_apply = jax.vmap(agent.apply, in_axes=(None, 0, 0))
-
     obs = normalize_observations(state.obs_stats, state.env_state.obs, config.normalization)
-    agent_keys = jax.random.split(act_key, num_envs)
-    output = batched_apply(state.params, obs, agent_keys)
-    bins = jax.vmap(distributions.sample)(jax.random.split(sample_key, num_envs), output.logits)
-    log_prob = jax.vmap(distributions.log_prob)(output.logits, bins)
-    actions = bins_to_actions(bins, env.action_spec.low, env.action_spec.high, config.agent.num_bins)
+    acted = acting.act(agent, state.params, obs, act_key, sample_key, action_spec=env.action_spec)
 
-    env_state = env.step(state.env_state, actions)
+    env_state = env.step(state.env_state, acted.actions)
     done = env_state.terminated | env_state.truncated
     obs_stats = state.obs_stats.update(env_state.obs) if config.normalization.observations else state.obs_stats
     reward = env_state.reward
@@ -75,17 +67,17 @@ def rollout_step(
 
     transition = RolloutStep(
         obs=obs,
-        agent_key=agent_keys,
-        bins=bins,
-        log_prob=log_prob,
-        value=output.value,
+        agent_key=acted.agent_keys,
+        bins=acted.bins,
+        log_prob=acted.log_prob,
+        value=acted.output.value,
         next_obs=next_obs,
         reward=reward,
         terminated=env_state.terminated,
         done=done,
         completed_return=env_state.completed_return,
         completed_length=env_state.completed_length,
-        agent_aux=output.aux,
+        agent_aux=acted.output.aux,
     )
     new_state = state.replace(obs_stats=obs_stats, reward_scaler=reward_scaler, env_state=env_state, key=key)
     return new_state, transition
@@ -96,7 +88,7 @@ def loss_fn(
 ) -> tuple[jax.Array, Metrics]:
     """PPO loss plus the agent's auxiliary loss on a minibatch `[M]`."""
     ppo = config.ppo
-    output = jax.vmap(agent.apply, in_axes=(None, 0, 0))(params, batch.obs, batch.agent_key)
+    output = acting.batched_apply(agent, params, batch.obs, batch.agent_key)
     log_probs = jax.vmap(distributions.log_prob)(output.logits, batch.bins)
     entropies = jax.vmap(distributions.entropy)(output.logits)
     advantages = batch.advantage
@@ -169,7 +161,7 @@ def bootstrap_values(
     truncated_obs = jnp.take(transitions.next_obs.reshape((truncated.shape[0], -1)), truncated_index, axis=0, mode="clip")
     current_obs = normalize_observations(state.obs_stats, state.env_state.obs, config.normalization)
     obs = jnp.concatenate([current_obs, truncated_obs])
-    values = jax.vmap(agent.apply, in_axes=(None, 0, 0))(state.params, obs, jax.random.split(key, obs.shape[0])).value
+    values = acting.batched_apply(agent, state.params, obs, jax.random.split(key, obs.shape[0])).value
     following = jnp.concatenate([transitions.value[1:], values[None, :num_envs]]).reshape(-1)
     # Padding indices are out of bounds and dropped.
     return following.at[truncated_index].set(values[num_envs:], mode="drop").reshape(unroll_length, num_envs)

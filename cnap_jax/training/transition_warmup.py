@@ -68,7 +68,7 @@ def pretrain_transition(
       The pre-trained parameters and the observation statistics of the random episodes.
     """
     collect_key, train_key = jax.random.split(key)
-    obs, bins, next_obs = collect_random_transitions(collect_key, env, config.agent.num_bins)
+    obs, bins, next_obs = collect_random_transitions(collect_key, env, agent.num_bins)
     obs_stats = RunningMeanStd.create((obs.shape[-1],)).update(obs)
     if config.normalization.observations:
         clip = config.normalization.clip
