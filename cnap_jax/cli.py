@@ -26,10 +26,12 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import Annotated
 
 import jax
 import tyro
 
+from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import (
     MUJOCO_ENVS,
     ConfigError,
@@ -61,6 +63,8 @@ from cnap_jax.training.stopping import RESUME_COMMAND, TrainingStopped
 DEFAULT_KEEP_CHECKPOINTS = 3
 PAPER_HUMANOID_CPU_NOTE = "humanoid's 1e6 steps: about 25 min on a shared 2-core CPU, 2 of them compiling, then the evaluation"
 """What the README measured for `python -m cnap_jax.train --env humanoid` on the CPU."""
+SAMPLER_HELP = "CNAP neighbour sampler: " + ", ".join(f"{name} ({spec.summary})" for name, spec in SAMPLERS.items()) + "."
+"""--sampler's help, from the registry of samplers."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,8 +97,8 @@ class TrainArgs:
     """Bins per action dimension; default: the preset's."""
     executor: str | None = None
     """CNAP executor: erdos_renyi (CNAP-R), binary (CNAP-B, our 20-state line), cartpole_tree (CNAP-B, the authors' binary tree) or the folder of one; default: the preset's."""
-    sampler: str | None = None
-    """CNAP neighbour sampler: expand_all, manual_gaussian, learned_gaussian, reuse_policy, learned_sampling, uniform."""
+    sampler: Annotated[str | None, tyro.conf.arg(help=SAMPLER_HELP)] = None
+    """CNAP neighbour sampler (its help is SAMPLER_HELP)."""
     lane_samplers: tuple[str, ...] | None = None
     """CNAP: several samplers trained side by side in one program, --seeds split evenly among them in this order (replaces --sampler)."""
     neighbours: int | None = None

@@ -9,12 +9,15 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+if TYPE_CHECKING:
+    from cnap_jax.agents.samplers import SamplerSpec
+
 AGENTS = ("ppo", "cnap")
 EXECUTORS = ("erdos_renyi", "binary", "cartpole_tree")
-SAMPLERS = ("expand_all", "manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling", "uniform")
 PRESETS = ("paper", "fast", "authors")
 POLICY_HEAD_INITS = ("orthogonal", "pytorch")
 PLANNING = ("executor", "zeroed", "none")
@@ -103,9 +106,9 @@ class AgentConfig:
     executor: str = "erdos_renyi"
     """CNAP: pre-trained executor, 'erdos_renyi' (CNAP-R), 'binary' (CNAP-B, our 20-state line), 'cartpole_tree' (CNAP-B, the authors' depth-10 binary tree), or the directory of one."""
     sampler: str = "manual_gaussian"
-    """CNAP: neighbour sampler (expand_all, manual_gaussian, learned_gaussian, reuse_policy, learned_sampling, uniform)."""
+    """CNAP: neighbour sampler, one of `agents.samplers.SAMPLERS`."""
     lane_samplers: tuple[str, ...] = ()
-    """CNAP: if given, these samplers (not expand_all) train side by side in one program and `sampler` is unused; the seeds are split into equal consecutive blocks, one per sampler, each block with the same keys."""
+    """CNAP: if given, these samplers (none that expands every action, as expand_all) train side by side in one program and `sampler` is unused; the seeds are split into equal consecutive blocks, one per sampler, each block with the same keys."""
     num_neighbours: int = 10
     """CNAP: K, actions expanded per tree node (expand_all always expands all N^D)."""
     gnn_steps: int = 1
@@ -139,8 +142,15 @@ class AgentConfig:
         return self.lane_samplers or (self.sampler,)
 
     def tree_width(self, action_dim: int) -> int:
-        """K, or N^D for expand_all."""
-        return self.num_bins**action_dim if self.samplers == ("expand_all",) else self.num_neighbours
+        """K, or N^D for a sampler that expands every action (expand_all); sampler lanes share `num_neighbours`."""
+        return sampler_registry()[self.samplers[0]].tree_width(self.num_neighbours, action_dim, self.num_bins)
+
+
+def sampler_registry() -> dict[str, SamplerSpec]:
+    """`agents.samplers.SAMPLERS`, imported when first needed: it imports jax, and `import cnap_jax.config` should not."""
+    from cnap_jax.agents.samplers import SAMPLERS
+
+    return SAMPLERS
 
 
 def seed_lanes(num_seeds: int, num_lanes: int) -> np.ndarray:
@@ -178,6 +188,8 @@ class TrainConfig:
 def validate(config: TrainConfig) -> None:
     """Raises ConfigError naming the first invalid field."""
     ppo = config.ppo
+    samplers = sampler_registry()
+    every_action = [name for name, spec in samplers.items() if spec.expands_every_action]
     checks = [
         (config.env in ENVS, f"env must be one of {', '.join(ENVS)}; got {config.env!r}."),
         (config.agent.kind in AGENTS, f"agent.kind must be one of {', '.join(AGENTS)}; got {config.agent.kind!r}."),
@@ -188,10 +200,10 @@ def validate(config: TrainConfig) -> None:
             f"agent.executor must be one of {', '.join(EXECUTORS)} or the directory of a pretrained executor "
             f"(with its manifest.json); got {config.agent.executor!r}.",
         ),
-        (config.agent.sampler in SAMPLERS, f"agent.sampler must be one of {', '.join(SAMPLERS)}; got {config.agent.sampler!r}."),
+        (config.agent.sampler in samplers, f"agent.sampler must be one of {', '.join(samplers)}; got {config.agent.sampler!r}."),
         (
-            all(name in SAMPLERS and name != "expand_all" for name in config.agent.lane_samplers),
-            f"agent.lane_samplers must be samplers other than expand_all (whose K differs); got {config.agent.lane_samplers}.",
+            all(name in samplers and name not in every_action for name in config.agent.lane_samplers),
+            f"agent.lane_samplers must be samplers other than {', '.join(every_action)} (whose K differs); got {config.agent.lane_samplers}.",
         ),
         (
             len(set(config.agent.lane_samplers)) == len(config.agent.lane_samplers),

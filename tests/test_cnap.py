@@ -12,7 +12,8 @@ import pytest
 
 from cnap_jax.agents import samplers
 from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, SharedInputDense, TreeSpec, execute_tree
-from cnap_jax.config import SAMPLERS, AgentConfig, ConfigError, PPOConfig, TrainConfig
+from cnap_jax.agents.samplers import SAMPLERS
+from cnap_jax.config import AgentConfig, ConfigError, PPOConfig, TrainConfig
 from cnap_jax.gnn_executor.processor import Processor, init_executor, processor_params_of
 from cnap_jax.runs.run_folder import train_keys
 from cnap_jax.training.checkpoints import config_from_json, config_to_json
@@ -53,7 +54,7 @@ def test_samplers_give_k_valid_one_hots(sampler):
         "reuse_policy": {"logits": jnp.zeros((2, 5)), "temperature": 1.0},
         "learned_sampling": {"logits": jnp.zeros((2, 5)), "temperature": 1.0},
     }.get(sampler, {})
-    one_hots = samplers.SAMPLERS[sampler](jax.random.PRNGKey(0), inputs, 7, 2, 5)
+    one_hots = samplers.SAMPLERS[sampler].draw(jax.random.PRNGKey(0), inputs, 7, 2, 5)
     assert one_hots.shape == (7, 2, 5)
     np.testing.assert_allclose(one_hots.sum(-1), 1.0, atol=1e-6)
     assert set(np.unique(np.asarray(one_hots))) <= {0.0, 1.0}

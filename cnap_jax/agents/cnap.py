@@ -129,11 +129,10 @@ class CNAPNetwork(nn.Module):
         self.node_projection = nn.Dense(self.executor_hidden_size)
         self.edge_projection = SharedInputDense(self.executor_hidden_size, shared_first=False)
         self.output_projection = nn.Dense(self.embedding_size)
-        if "learned_gaussian" in tree.samplers:
-            self.sampler_mean = nn.Dense(tree.action_dim)
-            self.sampler_std = nn.Dense(tree.action_dim)
-        if "learned_sampling" in tree.samplers:
-            self.sampler_logits = nn.Dense(tree.action_dim * tree.num_bins)
+        for name in tree.samplers:
+            for layer_name, layer in samplers.SAMPLERS[name].layers(tree.action_dim, tree.num_bins).items():
+                # The registry's name becomes the attribute's, and so the parameters' name.
+                setattr(self, layer_name, layer)
         if len(tree.samplers) > 1:
             self.sampler_choice = self.variable("lanes", "sampler_choice", lambda: jax.nn.one_hot(0, len(tree.samplers)))
 
@@ -142,39 +141,17 @@ class CNAPNetwork(nn.Module):
         flat_actions = one_hots.reshape(one_hots.shape[:-2] + (-1,))
         return z[:, None] + self.transition(z, flat_actions)
 
-    def sampler_inputs(self, sampler: str, z: jax.Array) -> dict[str, jax.Array]:
-        """The distribution parameters `sampler` reads at nodes with embeddings `[P, k]`."""
-        tree = self.tree
-        bins = tree.num_bins
-        num_nodes = z.shape[0]
-        temperature = jnp.full((num_nodes,), tree.gumbel_temperature)
-        if sampler == "learned_gaussian":
-            # Centred on the middle bin with a spread of N/4 at initialization, as Manual-Gaussian.
-            mean = (bins - 1) / 2 * (1.0 + jnp.tanh(self.sampler_mean(z)))
-            std = bins / 4 * jax.nn.softplus(self.sampler_std(z) + 0.5413) + 1e-3
-            return {"mean": mean, "std": std}
-        if sampler == "learned_sampling":
-            logits = self.sampler_logits(z).reshape(num_nodes, tree.action_dim, bins)
-            return {"logits": logits, "temperature": temperature}
-        if sampler == "reuse_policy":
-            # The policy head with the executor's output zeroed, as the paper does.
-            logits, _ = self.heads(jnp.concatenate([z, jnp.zeros_like(z)], axis=-1))
-            return {"logits": logits, "temperature": temperature}
-        return {}
-
     def expand(self, parents: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         """The children `[P, K, k]` of nodes `[P, k]` and their actions' one-hots `[P, K, D, N]`."""
         tree = self.tree
         node_keys = jax.random.split(key, parents.shape[0])
         draws = []
         for name in tree.samplers:
+            spec = samplers.SAMPLERS[name]
             sampler = functools.partial(
-                samplers.SAMPLERS[name],
-                num_neighbours=tree.num_neighbours,
-                action_dim=tree.action_dim,
-                num_bins=tree.num_bins,
+                spec.draw, num_neighbours=tree.num_neighbours, action_dim=tree.action_dim, num_bins=tree.num_bins
             )
-            draws.append(jax.vmap(sampler)(node_keys, self.sampler_inputs(name, parents)))
+            draws.append(jax.vmap(sampler)(node_keys, spec.inputs(self, parents)))
         one_hots = draws[0]
         if len(draws) > 1:
             # Weights of exactly 1 and 0: the sum is the chosen draw, bit for bit.

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, TreeSpec
 from cnap_jax.agents.networks import Agent, BaselineAgent
+from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import EXECUTORS, ConfigError, TrainConfig
 from cnap_jax.gnn_executor.processor import load_executor
 
@@ -27,9 +28,9 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
             policy_init=agent.policy_head_init,
         )
     width = agent.tree_width(action_dim)
-    if agent.samplers == ("expand_all",) and width > agent.expand_all_limit:
+    if SAMPLERS[agent.samplers[0]].expands_every_action and width > agent.expand_all_limit:
         raise ConfigError(
-            f"agent.sampler expand_all would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
+            f"agent.sampler {agent.samplers[0]} would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
             f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose a sampler or raise the limit."
         )
     if agent.executor in EXECUTORS:

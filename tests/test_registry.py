@@ -1,0 +1,60 @@
+"""One registry of samplers: the config, the network and the training command's help read it."""
+
+import contextlib
+import dataclasses
+import io
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from cnap_jax import cli
+from cnap_jax.agents.cnap import CNAPNetwork, TreeSpec
+from cnap_jax.agents.samplers import SAMPLERS
+from cnap_jax.config import AgentConfig, ConfigError, TrainConfig, validate
+
+
+def cnap_config(**agent_changes) -> TrainConfig:
+    return TrainConfig(agent=AgentConfig(kind="cnap", **agent_changes))
+
+
+def test_training_command_help_names_every_sampler():
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed), pytest.raises(SystemExit):
+        cli.main(["--help"])
+    help_text = printed.getvalue()
+    assert "--sampler" in help_text
+    assert [name for name in SAMPLERS if name not in help_text] == []
+
+
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_config_accepts_every_registered_sampler(name):
+    validate(cnap_config(sampler=name))
+
+
+def test_config_refuses_another_sampler_naming_the_registered_ones():
+    with pytest.raises(ConfigError, match=f"^agent.sampler must be one of {', '.join(SAMPLERS)}; got 'greedy'"):
+        validate(cnap_config(sampler="greedy"))
+
+
+def test_sampler_lanes_refuse_a_sampler_that_expands_every_action():
+    assert [name for name, spec in SAMPLERS.items() if spec.expands_every_action] == ["expand_all"]
+    config = dataclasses.replace(cnap_config(lane_samplers=("manual_gaussian", "expand_all")), num_seeds=2)
+    with pytest.raises(ConfigError, match="^agent.lane_samplers must be samplers other than expand_all "):
+        validate(config)
+
+
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_tree_width_is_the_registered_k_rule(name):
+    width = AgentConfig(kind="cnap", sampler=name, num_bins=5, num_neighbours=7).tree_width(action_dim=2)
+    assert width == (25 if SAMPLERS[name].expands_every_action else 7)
+
+
+@pytest.mark.parametrize("name", SAMPLERS)
+def test_the_network_holds_exactly_the_registered_layers_of_its_sampler(name):
+    spec = SAMPLERS[name]
+    tree = TreeSpec(2, 3, spec.tree_width(4, 2, 3), 1, (name,), gumbel_temperature=1.0, gamma=0.9)
+    network = CNAPNetwork(tree=tree, hidden_size=4, embedding_size=4, transition_hidden_size=4, executor_hidden_size=4)
+    params = jax.eval_shape(network.init, jax.random.PRNGKey(0), jnp.zeros(2), jax.random.PRNGKey(1))["params"]
+    shared = {"encoder", "transition", "heads", "node_projection", "edge_projection", "output_projection"}
+    assert set(params) - shared == set(spec.layers(2, 3))
