@@ -25,7 +25,8 @@ import tyro
 
 from cnap_jax.gnn_executor.graphs import BINARY_NUM_ACTIONS, GRAPH_TYPES
 from cnap_jax.gnn_executor.imitation import evaluate, sample_graphs, summarize
-from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, restore_executor
+from cnap_jax.gnn_executor.processor import restore_executor
+from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 
 SIZES = ((20, 5), (50, 10), (100, 20))
 
@@ -34,8 +35,8 @@ SIZES = ((20, 5), (50, 10), (100, 20))
 class EvalConfig:
     """Evaluation of pretrained executors."""
 
-    executors: tuple[str, ...] = SHIPPED_EXECUTORS
-    """Names of the shipped executors to evaluate."""
+    executors: tuple[str, ...] = tuple(name for name, spec in SHIPPED_EXECUTORS.items() if not spec.fixed_mdp)
+    """Names of the shipped executors to evaluate; default: those pre-trained on random MDPs."""
     graph_types: tuple[str, ...] = GRAPH_TYPES
     """Types of the held-out MDPs."""
     states_per_cell: int = 5000

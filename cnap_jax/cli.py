@@ -42,6 +42,7 @@ from cnap_jax.config import (
     validate,
 )
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
+from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 from cnap_jax.runs.run_folder import abstract_train_state, trainer_for
 from cnap_jax.runs.run_lock import LOCK_FILE, RunLocked, hold_run_folder
 from cnap_jax.runs.training_run import EVAL_FILE, train_run
@@ -63,6 +64,11 @@ from cnap_jax.training.stopping import RESUME_COMMAND, TrainingStopped
 DEFAULT_KEEP_CHECKPOINTS = 3
 PAPER_HUMANOID_CPU_NOTE = "humanoid's 1e6 steps: about 25 min on a shared 2-core CPU, 2 of them compiling, then the evaluation"
 """What the README measured for `python -m cnap_jax.train --env humanoid` on the CPU."""
+EXECUTOR_HELP = (
+    "CNAP executor: " + ", ".join(f"{name} ({spec.summary})" for name, spec in SHIPPED_EXECUTORS.items())
+    + " or the folder of one; default: the preset's."
+)
+"""--executor's help, from the registry of shipped executors."""
 SAMPLER_HELP = "CNAP neighbour sampler: " + ", ".join(f"{name} ({spec.summary})" for name, spec in SAMPLERS.items()) + "."
 """--sampler's help, from the registry of samplers."""
 
@@ -95,8 +101,8 @@ class TrainArgs:
     """Time limit in steps; default: the environment's (999 for mountaincar, 1000 for MuJoCo)."""
     bins: int | None = None
     """Bins per action dimension; default: the preset's."""
-    executor: str | None = None
-    """CNAP executor: erdos_renyi (CNAP-R), binary (CNAP-B, our 20-state line), cartpole_tree (CNAP-B, the authors' binary tree) or the folder of one; default: the preset's."""
+    executor: Annotated[str | None, tyro.conf.arg(help=EXECUTOR_HELP)] = None
+    """CNAP executor (its help is EXECUTOR_HELP)."""
     sampler: Annotated[str | None, tyro.conf.arg(help=SAMPLER_HELP)] = None
     """CNAP neighbour sampler (its help is SAMPLER_HELP)."""
     lane_samplers: tuple[str, ...] | None = None

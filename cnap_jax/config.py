@@ -13,11 +13,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
+
 if TYPE_CHECKING:
     from cnap_jax.agents.samplers import SamplerSpec
 
 AGENTS = ("ppo", "cnap")
-EXECUTORS = ("erdos_renyi", "binary", "cartpole_tree")
 PRESETS = ("paper", "fast", "authors")
 POLICY_HEAD_INITS = ("orthogonal", "pytorch")
 PLANNING = ("executor", "zeroed", "none")
@@ -104,7 +105,7 @@ class AgentConfig:
     embedding_size: int = 64
     """k, size of the state embedding."""
     executor: str = "erdos_renyi"
-    """CNAP: pre-trained executor, 'erdos_renyi' (CNAP-R), 'binary' (CNAP-B, our 20-state line), 'cartpole_tree' (CNAP-B, the authors' depth-10 binary tree), or the directory of one."""
+    """CNAP: pre-trained executor, one of `gnn_executor.shipped.SHIPPED_EXECUTORS` ('erdos_renyi' is CNAP-R, 'binary' CNAP-B), or the directory of one."""
     sampler: str = "manual_gaussian"
     """CNAP: neighbour sampler, one of `agents.samplers.SAMPLERS`."""
     lane_samplers: tuple[str, ...] = ()
@@ -196,8 +197,8 @@ def validate(config: TrainConfig) -> None:
         (config.agent.num_bins >= 2, f"agent.num_bins must be at least 2; got {config.agent.num_bins}."),
         (
             # manifest.json is cnap_jax.executor.MANIFEST_FILE; importing that module would pull in jax.
-            config.agent.executor in EXECUTORS or (Path(config.agent.executor) / "manifest.json").is_file(),
-            f"agent.executor must be one of {', '.join(EXECUTORS)} or the directory of a pretrained executor "
+            config.agent.executor in SHIPPED_EXECUTORS or (Path(config.agent.executor) / "manifest.json").is_file(),
+            f"agent.executor must be one of {', '.join(SHIPPED_EXECUTORS)} or the directory of a pretrained executor "
             f"(with its manifest.json); got {config.agent.executor!r}.",
         ),
         (config.agent.sampler in samplers, f"agent.sampler must be one of {', '.join(samplers)}; got {config.agent.sampler!r}."),

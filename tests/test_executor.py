@@ -142,7 +142,7 @@ def test_missing_or_corrupt_executor_says_how_to_rebuild(tmp_path):
     manifest_path = tmp_path / "tampered" / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
     manifest_path.write_text(json.dumps({**manifest, "params_sha256": "0" * 64}))
-    rebuild_other = r"`python -m cnap_jax\.pretrain --graph erdos_renyi\|binary --out "
+    rebuild_other = r"`python -m cnap_jax\.pretrain --graph erdos_renyi\|binary\|cartpole_tree --out "
     with pytest.raises(ExecutorLoadError, match="checksum.*" + rebuild_other):
         load_executor("tampered", root=tmp_path)
 

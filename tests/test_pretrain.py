@@ -98,7 +98,8 @@ def assert_reproduces_manifest_metrics(name, root=None):
             np.testing.assert_allclose(metrics[mode][metric], value, err_msg=f"{mode} {metric}", **tolerance)
 
 
-@pytest.mark.parametrize("name", SHIPPED_EXECUTORS)
+# cartpole_tree's one fixed MDP is large: its own test below is marked slow.
+@pytest.mark.parametrize("name", [name for name, spec in SHIPPED_EXECUTORS.items() if not spec.fixed_mdp])
 def test_shipped_executor_reproduces_its_manifest_metrics(name):
     assert_reproduces_manifest_metrics(name)
 

@@ -7,8 +7,9 @@ from pathlib import Path
 from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, TreeSpec
 from cnap_jax.agents.networks import Agent, BaselineAgent
 from cnap_jax.agents.samplers import SAMPLERS
-from cnap_jax.config import EXECUTORS, ConfigError, TrainConfig
+from cnap_jax.config import ConfigError, TrainConfig
 from cnap_jax.gnn_executor.processor import load_executor
+from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 
 
 def make_agent(config: TrainConfig, action_dim: int) -> Agent:
@@ -33,7 +34,7 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
             f"agent.sampler {agent.samplers[0]} would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
             f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose a sampler or raise the limit."
         )
-    if agent.executor in EXECUTORS:
+    if agent.executor in SHIPPED_EXECUTORS:
         processor_params, manifest = load_executor(agent.executor)
     else:
         executor_dir = Path(agent.executor).absolute()

@@ -40,6 +40,7 @@ import tqdm
 from cnap_jax.config import ConfigError
 from cnap_jax.gnn_executor.graphs import MDPGraph, cartpole_tree_mdp, cartpole_tree_tables, generate_mdp
 from cnap_jax.gnn_executor.processor import Executor, init_executor
+from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.value_iteration import bellman_backup, greedy_policy, value_iteration
 
 # Float32 matrix products on accelerators too, whose default TF32 rounding (about
@@ -47,15 +48,15 @@ from cnap_jax.gnn_executor.value_iteration import bellman_backup, greedy_policy,
 # compute in float32 anyway.
 MATMUL_PRECISION = "highest"
 
-# The most actions of a training MDP when --num-actions is not given.
-DEFAULT_NUM_ACTIONS = {"erdos_renyi": 8, "binary": 2, "cartpole_tree": 2}
+GraphName = Literal[tuple(SHIPPED_EXECUTORS)]
+"""The graph types pretraining knows: one per shipped executor, which each reproduces."""
 
 
 @dataclasses.dataclass(frozen=True)
 class PretrainConfig:
     """Pretraining of a value-iteration executor."""
 
-    graph: Literal["erdos_renyi", "binary", "cartpole_tree"] = "erdos_renyi"
+    graph: GraphName = "erdos_renyi"
     """Type of the random training MDPs; cartpole_tree is one fixed MDP, the authors' CNAP-B graph."""
     out: Path | None = None
     """Directory for the checkpoint and manifest; None: ./executors/<graph> (the package's own, cnap_jax/executors/<graph>, only when named)."""
@@ -107,9 +108,11 @@ class PretrainConfig:
         for field, minimum in minimums.items():
             if getattr(self, field) < minimum:
                 raise ConfigError(f"{field} must be at least {minimum}, got {getattr(self, field)}.")
-        if self.graph in ("binary", "cartpole_tree") and (self.actions, self.min_actions) != (2, 2):
+        spec = SHIPPED_EXECUTORS[self.graph]
+        if spec.exact_actions and (self.actions, self.min_actions) != (spec.num_actions, spec.num_actions):
             raise ConfigError(
-                f"num_actions and min_actions must be 2 for {self.graph} graphs, got {self.actions} and {self.min_actions}."
+                f"num_actions and min_actions must be {spec.num_actions} for {self.graph} graphs, "
+                f"got {self.actions} and {self.min_actions}."
             )
         if self.actions < self.min_actions:
             raise ConfigError(f"num_actions must be at least min_actions ({self.min_actions}), got {self.actions}.")
@@ -130,7 +133,7 @@ class PretrainConfig:
     @property
     def actions(self) -> int:
         """The number of actions of the training MDPs."""
-        return DEFAULT_NUM_ACTIONS[self.graph] if self.num_actions is None else self.num_actions
+        return SHIPPED_EXECUTORS[self.graph].num_actions if self.num_actions is None else self.num_actions
 
     @property
     def states(self) -> int:

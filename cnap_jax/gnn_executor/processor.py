@@ -6,8 +6,8 @@ are separable from the encoders and the decoder.
 
 Interface for the agent
 -----------------------
-``processor_params, manifest = load_executor("erdos_renyi")`` (or ``"binary"``)
-loads a shipped, pretrained processor: ``processor_params`` is the variables dict
+``processor_params, manifest = load_executor("erdos_renyi")`` (or another of
+``shipped.SHIPPED_EXECUTORS``) loads a shipped, pretrained processor: ``processor_params`` is the variables dict
 ``{"params": ...}`` of ``Processor(hidden=manifest["hidden"])``.
 
 One round of the processor over the children of a fixed-branching planning tree,
@@ -71,8 +71,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from cnap_jax.gnn_executor.graphs import MDPGraph, expected_successor, graph_from_dense
+from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS, pretrain_command
 
-SHIPPED_EXECUTORS = ("erdos_renyi", "binary")
 MANIFEST_FILE = "manifest.json"
 CHECKPOINT_DIR = "checkpoint"
 
@@ -288,8 +288,8 @@ def restore_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
     """Loads a pretrained Executor's variables and manifest.
 
     Args:
-      name: the executor's directory under ``root``: ``"erdos_renyi"`` or
-        ``"binary"`` for the shipped ones.
+      name: the executor's directory under ``root``: a name in
+        ``shipped.SHIPPED_EXECUTORS`` for the shipped ones.
       root: the directory holding executors; the package's own if None.
 
     Returns:
@@ -299,8 +299,10 @@ def restore_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
       ExecutorLoadError: the files are missing, unreadable or fail their checksum.
     """
     directory = (default_executor_root() if root is None else Path(root)).absolute() / name
-    graph_type = name if name in SHIPPED_EXECUTORS else "|".join(SHIPPED_EXECUTORS)
-    rebuild = f"python -m cnap_jax.pretrain --graph {graph_type}"
+    if name in SHIPPED_EXECUTORS:
+        rebuild = pretrain_command(name)
+    else:
+        rebuild = f"python -m cnap_jax.pretrain --graph {'|'.join(SHIPPED_EXECUTORS)}"
     if root is not None:
         rebuild += f" --out {directory}"
     try:
@@ -326,7 +328,7 @@ def load_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
     """Loads a pretrained processor for the agent.
 
     Args:
-      name: ``"erdos_renyi"`` or ``"binary"`` (or another executor under ``root``).
+      name: a name in ``shipped.SHIPPED_EXECUTORS`` (or another executor under ``root``).
       root: the directory holding executors; the package's own if None.
 
     Returns:

@@ -11,6 +11,8 @@ import numpy as np
 # headless process works alike.
 from matplotlib.figure import Figure
 
+from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
+
 
 def plot_learning_curves(
     curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path, title: str = "", ylabel: str = "episode return"
@@ -64,7 +66,8 @@ def curves_by_sampler(
 
 
 def paper_label(agent_kind: str, executor: str) -> str:
-    """The paper's name of an agent: PPO (the baseline), CNAP-R (Erdős–Rényi executor) or CNAP-B (binary)."""
+    """The paper's name of an agent: PPO (the baseline), CNAP-R (Erdős–Rényi executor) or CNAP-B (binary); `CNAP (<executor>)` otherwise."""
     if agent_kind == "ppo":
         return "PPO"
-    return {"erdos_renyi": "CNAP-R", "binary": "CNAP-B"}.get(executor, f"CNAP ({executor})")
+    spec = SHIPPED_EXECUTORS.get(executor)
+    return spec.paper_label if spec is not None and spec.paper_label is not None else f"CNAP ({executor})"
