@@ -8,8 +8,10 @@ import jax
 
 from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, TreeSpec
 from cnap_jax.agents.networks import Agent, BaselineAgent
-from cnap_jax.config import EXECUTORS, ConfigError, TrainConfig
+from cnap_jax.agents.samplers import SAMPLERS
+from cnap_jax.config import ConfigError, TrainConfig
 from cnap_jax.gnn_executor.processor import load_executor
+from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 
 
 def make_agent(config: TrainConfig, action_dim: int) -> Agent:
@@ -29,14 +31,14 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
             policy_init=agent.policy_head_init,
         )
     width = agent.tree_width(action_dim)
-    if agent.samplers == ("expand_all",) and width > agent.expand_all_limit:
+    if SAMPLERS[agent.samplers[0]].expands_every_action and width > agent.expand_all_limit:
         raise ConfigError(
-            f"agent.sampler expand_all would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
+            f"agent.sampler {agent.samplers[0]} would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
             f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose a sampler or raise the limit."
         )
     if agent.tree_precision not in ("default", "F32_F32_F32") and jax.default_backend() == "cpu":
         raise ConfigError(f"agent.tree_precision {agent.tree_precision} needs a GPU: the CPU computes matmuls in float32 only.")
-    if agent.executor in EXECUTORS:
+    if agent.executor in SHIPPED_EXECUTORS:
         processor_params, manifest = load_executor(agent.executor)
     else:
         executor_dir = Path(agent.executor).absolute()
