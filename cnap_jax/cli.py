@@ -31,15 +31,7 @@ import jax
 import tyro
 
 from cnap_jax.agents.samplers import SAMPLERS
-from cnap_jax.config import (
-    MUJOCO_ENVS,
-    ConfigError,
-    TrainConfig,
-    check_agent_overrides,
-    preset,
-    total_steps_rounding,
-    validate,
-)
+from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset, validate
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
 from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 from cnap_jax.runs.folder import RunFolder
@@ -63,6 +55,31 @@ EXECUTOR_HELP = (
 """--executor's help, from the registry of shipped executors."""
 SAMPLER_HELP = "CNAP neighbour sampler: " + ", ".join(f"{name} ({spec.summary})" for name, spec in SAMPLERS.items()) + "."
 """--sampler's help, from the registry of samplers."""
+
+
+CNAP_ONLY_FIELDS = (
+    "executor", "sampler", "lane_samplers", "num_neighbours", "gnn_steps", "transition_coef", "pretrain_episodes", "planning",
+    "tree_precision",
+)
+"""AgentConfig fields that only the cnap agent reads."""
+
+
+def check_agent_overrides(kind: str, overridden: list[str]) -> None:
+    """Raises ConfigError naming the overridden AgentConfig fields that agent `kind` ignores (CNAP's, for ppo)."""
+    ignored = [f"agent.{name}" for name in overridden if kind != "cnap" and name in CNAP_ONLY_FIELDS]
+    if ignored:
+        raise ConfigError(f"{', '.join(ignored)} only apply to the cnap agent; drop them or pass --agent cnap.")
+
+
+def total_steps_rounding(ppo: PPOConfig) -> str | None:
+    """How `total_steps` is rounded down to whole rollouts, for the run's header; None when it is a whole number of them."""
+    if ppo.total_steps % ppo.batch_size == 0:
+        return None
+    return (
+        f"total_steps {ppo.total_steps:,} rounded down to {ppo.num_updates * ppo.batch_size:,}: whole rollouts of "
+        f"{ppo.num_envs} envs x {ppo.unroll_length} steps"
+    )
+
 
 
 @dataclasses.dataclass(frozen=True)

@@ -322,30 +322,6 @@ def _ppo_checks(ppo: PPOConfig) -> list[Check]:
     ]
 
 
-CNAP_ONLY_FIELDS = (
-    "executor", "sampler", "lane_samplers", "num_neighbours", "gnn_steps", "transition_coef", "pretrain_episodes", "planning",
-    "tree_precision",
-)
-"""AgentConfig fields that only the cnap agent reads."""
-
-
-def check_agent_overrides(kind: str, overridden: list[str]) -> None:
-    """Raises ConfigError naming the overridden AgentConfig fields that agent `kind` ignores (CNAP's, for ppo)."""
-    ignored = [f"agent.{name}" for name in overridden if kind != "cnap" and name in CNAP_ONLY_FIELDS]
-    if ignored:
-        raise ConfigError(f"{', '.join(ignored)} only apply to the cnap agent; drop them or pass --agent cnap.")
-
-
-def total_steps_rounding(ppo: PPOConfig) -> str | None:
-    """How `total_steps` is rounded down to whole rollouts, for the run's header; None when it is a whole number of them."""
-    if ppo.total_steps % ppo.batch_size == 0:
-        return None
-    return (
-        f"total_steps {ppo.total_steps:,} rounded down to {ppo.num_updates * ppo.batch_size:,}: whole rollouts of "
-        f"{ppo.num_envs} envs x {ppo.unroll_length} steps"
-    )
-
-
 def preset(env: str, name: str = "paper") -> TrainConfig:
     """The named preset for an environment.
 

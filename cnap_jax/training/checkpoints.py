@@ -212,11 +212,13 @@ class RunCheckpointer:
         Raises:
           WriteFailed: one of them failed.
         """
-        try:
-            with self._writing():
+        # close() can raise the background write's error again: inside `_writing`, so that it too
+        # becomes the one sentence of `WriteFailed` rather than replacing it with the raw error.
+        with self._writing():
+            try:
                 self._manager.wait_until_finished()
-        finally:
-            self._manager.close()
+            finally:
+                self._manager.close()
 
 
 def _restore_step(
