@@ -25,7 +25,7 @@ from cnap_jax import envs
 
 SOLVER_SETTINGS: dict[str, dict[str, Any] | None] = {
     "model file": None,
-    "1 iteration, 4 line-search steps (brax's Humanoid)": envs._FAST_HUMANOID_SOLVER,
+    "1 iteration, 4 line-search steps (brax's Humanoid)": envs.FAST_HUMANOID_SOLVER,
     "1 iteration, 50 line-search steps": {"opt.iterations": 1, "opt.ls_iterations": 50},
     "4 iterations, 4 line-search steps": {"opt.iterations": 4, "opt.ls_iterations": 4},
     "converged: 100 iterations, 50 line-search steps": {"opt.iterations": 100, "opt.ls_iterations": 50},
@@ -67,7 +67,7 @@ def random_rollout(core: Any, num_envs: int, length: int):
 
 def measure(args: Args, solver_options: dict[str, Any] | None) -> dict[str, float]:
     """Env steps/s (all envs together), compile seconds and random-action returns of one setting."""
-    core = envs._brax_core(args.env, solver_options)
+    core = envs.brax_core(args.env, solver_options)
     start_states, _ = jax.jit(jax.vmap(core.reset))(jax.random.split(jax.random.PRNGKey(0), args.num_envs))
     timed = random_rollout(core, args.num_envs, args.unroll_length)
     started = time.perf_counter()

@@ -35,7 +35,7 @@ class Args:
 def main(args: Args) -> int:
     env = args.train_args[args.train_args.index("--env") + 1]
     options = {"opt.iterations": args.iterations, "opt.ls_iterations": args.ls_iterations}
-    envs._CORE_BUILDERS[env] = functools.partial(envs._brax_core, env, options)
+    envs.register_env(env, functools.partial(envs.brax_core, env, options))
     print(f"{env}: MJX solver {options}", flush=True)
     return cli.main(list(args.train_args))
 

@@ -5,6 +5,7 @@ compiles only mountaincar (cheap) and swimmer; the brax envs are compiled by the
 slow (pytest tests/test_envs.py -m slow) and are only traced (jax.eval_shape) by default.
 """
 
+import dataclasses
 import pathlib
 import time
 
@@ -14,6 +15,7 @@ import mujoco
 import numpy as np
 import pytest
 
+import cnap_jax
 from cnap_jax import envs
 
 # name: (observation size, action dimension)
@@ -92,6 +94,14 @@ def test_shapes_dtypes_and_default_limit_by_tracing(name):
     # Same structure, shapes, dtypes and weak types before and after a step: jit compiles
     # step once and feeds its output back in without compiling again.
     assert _leaf_types(next_state) == _leaf_types(state)
+
+
+def test_register_env_gives_a_name_another_builder(monkeypatch):
+    monkeypatch.setitem(envs._BUILDERS, "mountaincar", envs._BUILDERS["mountaincar"])  # Restored after the test.
+    envs.register_env("mountaincar", lambda: dataclasses.replace(envs.mountaincar_core(), default_episode_length=5))
+    assert envs.make_env("mountaincar", num_envs=2).episode_length == 5
+    with pytest.raises(ValueError, match="Unknown environment 'cartpole'; valid names: mountaincar, swimmer"):
+        envs.register_env("cartpole", envs.mountaincar_core)
 
 
 def test_mujoco_warnings_become_python_warnings(tmp_path, monkeypatch):
@@ -299,7 +309,7 @@ def _gymnasium_swimmer_xml():
 
 
 def test_vendored_swimmer_xml_is_gymnasiums():
-    vendored = pathlib.Path(envs.__file__).parent / "assets" / "swimmer.xml"
+    vendored = pathlib.Path(cnap_jax.__file__).parent / "assets" / "swimmer.xml"
     origin_comment, model = vendored.read_text().split("\n", 1)
     assert origin_comment.startswith("<!--") and "gymnasium" in origin_comment
     assert model == _gymnasium_swimmer_xml().read_text()
