@@ -6,7 +6,7 @@ minibatches of 64) is latency-bound on a GPU: each update is 64 sequential env s
 (all seeds in one `jax.vmap`, as the CLI trains them) grows with the number of seeds, which
 says how many runs one program can hold before the GPU is busy. With `--lane-samplers`,
 each program trains those samplers side by side (the seeds split among them), as
-`experiments/mujoco.py` trains a figure's four samplers.
+`experiments/mujoco_figures.py` trains a figure's four samplers.
 
   python benchmarks/seed_lanes.py --env humanoid --agent cnap --seeds 5 20
   python benchmarks/seed_lanes.py --seeds 20 --lane-samplers manual_gaussian learned_gaussian reuse_policy learned_sampling

@@ -25,16 +25,14 @@ import time
 from pathlib import Path
 from typing import Annotated, Union
 
-import script_path  # noqa: F401  (first: experiments/mujoco.py would shadow the mujoco package)
-
 import jax
 import numpy as np
 import tyro
 
 from cnap_jax.config import TrainConfig, preset
 from cnap_jax.envs import make_env
-from cnap_jax.runs.episodes import evaluate_seeds
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
+from cnap_jax.runs.episodes import evaluate_seeds
 from cnap_jax.runs.run_folder import eval_keys, train_keys
 from cnap_jax.training.loop import make_train
 from cnap_jax.training.seeds import vmap_seeds

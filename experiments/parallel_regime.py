@@ -16,7 +16,7 @@ the GPU: per env our PPO, CNAP Manual-Gaussian, the Brax seeds, then CNAP Learne
 Our runs stopped at `--time-limit` resume from their newest checkpoint when the command is
 repeated (with their compiled programs in `RUNS_DIR/jax_cache`); a Brax run cannot resume, so it
 does not start unless its estimated time fits before the limit. The samplers do not train as
-lanes of one program (as `mujoco.py` trains them): lanes share one wall-clock, which is what
+lanes of one program (as `mujoco_figures.py` trains them): lanes share one wall-clock, which is what
 this comparison measures.
 
 `report` writes `experiments/results/parallel_regime.md` and `parallel_regime.png`: learning
@@ -37,15 +37,12 @@ import time
 from pathlib import Path
 from typing import Literal
 
-import script_path  # noqa: F401  (first: experiments/mujoco.py would shadow the mujoco package)
-
 import numpy as np
 import tyro
 
-from cnap_jax.runs.training_run import PROCESSES_FILE
-
-from cnap_jax.training.chunked import chunk_size
 from cnap_jax.config import preset
+from cnap_jax.runs.training_run import PROCESSES_FILE
+from cnap_jax.training.chunked import chunk_size
 from cnap_jax.training.metrics_log import TENSORBOARD_DIR, read_metrics
 
 EXPERIMENTS = Path(__file__).resolve().parent
@@ -79,7 +76,7 @@ TRAIN_MODULE = [sys.executable, "-m", "cnap_jax.train"]
 
 
 def load_script(path: Path):
-    """A script of this repository as a module, loaded by its path (script_path keeps `experiments/` off sys.path)."""
+    """A script of this repository as a module, loaded by its path."""
     name = f"{path.parent.name}_{path.stem}"
     if name not in sys.modules:
         spec = importlib.util.spec_from_file_location(name, path)
@@ -89,7 +86,7 @@ def load_script(path: Path):
     return sys.modules[name]
 
 
-MUJOCO = load_script(EXPERIMENTS / "mujoco.py")
+MUJOCO = load_script(EXPERIMENTS / "mujoco_figures.py")
 
 
 @dataclasses.dataclass(frozen=True)

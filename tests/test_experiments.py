@@ -1,4 +1,4 @@
-"""`experiments/mujoco.py` (which runs it trains, how its report reads a lanes run) and `experiments/mountaincar.py`'s rows."""
+"""`experiments/mujoco_figures.py` (which runs it trains, how its report reads a lanes run) and `experiments/mountaincar.py`'s rows."""
 
 import dataclasses
 import importlib.util
@@ -16,10 +16,9 @@ EXPERIMENTS = Path(__file__).parents[1] / "experiments"
 FOUR_SAMPLERS = ("manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling")
 
 
-def load_mujoco_script(name="mujoco"):
-    """The script under another module name, so that it does not stand for the mujoco package."""
-    sys.path.insert(0, str(EXPERIMENTS))  # For its `import script_path`, which takes the folder out again.
-    spec = importlib.util.spec_from_file_location(f"{name}_experiments", EXPERIMENTS / f"{name}.py")
+def load_script(name="mujoco_figures"):
+    """A script of experiments/ as the module `experiments_NAME`."""
+    spec = importlib.util.spec_from_file_location(f"experiments_{name}", EXPERIMENTS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # Its dataclasses look their module up there.
     spec.loader.exec_module(module)
@@ -27,7 +26,7 @@ def load_mujoco_script(name="mujoco"):
 
 
 def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
-    script = load_mujoco_script()
+    script = load_script()
     runs = tmp_path / "runs"
     summary = lambda mean: {mode: {"mean": mean, "std": 1.0} for mode in ("greedy", "sampled")}  # noqa: E731
     lanes_config = TrainConfig(env="humanoid", agent=AgentConfig(kind="cnap", lane_samplers=FOUR_SAMPLERS), num_seeds=8)
@@ -62,7 +61,7 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
 
 
 def test_mujoco_figure_draws_from_the_curves_csvs_of_earlier_reports(tmp_path):
-    script = load_mujoco_script()
+    script = load_script()
     header = "env,agent,seed,update,env_steps,episode_return\n"
     rows = lambda agent, returns: "".join(  # noqa: E731
         f"swimmer,{agent},{seed},{update + 1},{2048 * (update + 1)},{value}\n"
@@ -93,7 +92,7 @@ class FinishedProcess:
 
 
 def test_mujoco_train_gives_its_runs_a_shared_compilation_cache(tmp_path, monkeypatch):
-    script = load_mujoco_script()
+    script = load_script()
     environments = []
     monkeypatch.setattr(script.subprocess, "Popen", lambda command, env, **_: environments.append(env) or FinishedProcess())
     monkeypatch.setattr(script.time, "sleep", lambda seconds: None)
@@ -111,7 +110,7 @@ def test_mujoco_train_gives_its_runs_a_shared_compilation_cache(tmp_path, monkey
 
 
 def test_mountaincar_rows_keep_their_keys_and_build_their_ablations():
-    script = load_mujoco_script("mountaincar")
+    script = load_script("mountaincar")
     assert script.Variant("cnap_r", 10).key == "cnap_r/10/1"  # As in the 10-seed store.
     zeroed = script.Variant("cnap_r", 10, planning="zeroed")
     assert zeroed.key == "cnap_r/10/1/planning=zeroed" and zeroed.changes == "planning zeroed"

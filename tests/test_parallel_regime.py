@@ -28,8 +28,7 @@ CHECKPOINT_EVERY = 4
 
 
 def load_script():
-    """The script as a module (its `import script_path` needs the folder on sys.path, which it takes out again)."""
-    sys.path.insert(0, str(EXPERIMENTS))
+    """The script as a module."""
     spec = importlib.util.spec_from_file_location("experiments_parallel_regime", EXPERIMENTS / "parallel_regime.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # Its dataclasses look their module up there.
@@ -107,7 +106,7 @@ def test_units_are_queued_in_order_and_resume_only_with_a_checkpoint(tmp_path):
 
 def test_train_does_not_import_rliable(tmp_path):
     """The GPU machine has no rliable: only `report` may import cnap_jax.stats."""
-    check = (f"import importlib.util, sys; sys.path.insert(0, {str(EXPERIMENTS)!r}); "
+    check = ("import importlib.util, sys; "
              f"spec = importlib.util.spec_from_file_location('script', {str(EXPERIMENTS / 'parallel_regime.py')!r}); "
              "script = importlib.util.module_from_spec(spec); sys.modules['script'] = script; spec.loader.exec_module(script); "
              f"script.train(script.Args(command='train', agents=(), runs_dir=script.Path({str(tmp_path)!r}))); "

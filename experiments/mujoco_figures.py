@@ -9,11 +9,11 @@ transitions per rollout, 10 epochs x 32 minibatches; N = 11, K = 10, 1 GNN step)
 except that the 2048 transitions come from `--num-envs` parallel environments of
 2048 / num-envs steps each instead of one environment's 2048 steps.
 
-  python experiments/mujoco.py train --figures 4          # Swimmer, HalfCheetah: PPO and every sampler
-  python experiments/mujoco.py train --envs humanoid --agents ppo manual_gaussian --jobs 2
-  python experiments/mujoco.py report                     # tables, curves and CSVs from the run folders
-  python experiments/mujoco.py frames                     # 8 frames of PPO and CNAP (Manual-Gaussian)
-  python experiments/mujoco.py figure --curves A/mujoco_curves.csv B/mujoco_curves.csv --results-dir C
+  python experiments/mujoco_figures.py train --figures 4          # Swimmer, HalfCheetah: PPO and every sampler
+  python experiments/mujoco_figures.py train --envs humanoid --agents ppo manual_gaussian --jobs 2
+  python experiments/mujoco_figures.py report                     # tables, curves and CSVs from the run folders
+  python experiments/mujoco_figures.py frames                     # 8 frames of PPO and CNAP (Manual-Gaussian)
+  python experiments/mujoco_figures.py figure --curves A/mujoco_curves.csv B/mujoco_curves.csv --results-dir C
 
 `report` writes `experiments/results/mujoco.md`, `mujoco_curves.csv` (per seed and update)
 and `figure4.png` / `figure5.png`, laid out as the paper's figures: one panel per env and
@@ -34,8 +34,6 @@ import sys
 import time
 from pathlib import Path
 from typing import Literal
-
-import script_path  # noqa: F401  (first: this file's name would shadow the mujoco package)
 
 import numpy as np
 import tyro
