@@ -1,8 +1,11 @@
+"""Presets, validation (one sentence naming the field) and the config's own list of envs."""
+
 import dataclasses
 
 import pytest
 
 from cnap_jax.config import ENVS, PRESETS, ConfigError, preset, validate
+from tiny_runs import cnap_config
 
 
 @pytest.mark.parametrize("env", ENVS)
@@ -77,3 +80,26 @@ def test_bad_ablation_options_are_refused(field, value):
     config = preset("mountaincar")
     with pytest.raises(ConfigError, match=f"agent.{field}"):
         validate(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="cnap", **{field: value})))
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        (dict(lane_samplers=("manual_gaussian", "expand_all")), "other than expand_all"),
+        (dict(lane_samplers=("manual_gaussian",)), "at least two"),
+        (dict(kind="ppo", lane_samplers=("manual_gaussian", "uniform")), "cnap agent"),
+        (dict(lane_samplers=("manual_gaussian", "uniform", "reuse_policy")), "multiple of the 3"),
+        (dict(lane_samplers=("uniform", "uniform")), "must not repeat"),
+    ],
+)
+def test_bad_sampler_lanes_are_refused(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        validate(dataclasses.replace(cnap_config(**changes), num_seeds=2))
+
+
+def test_planning_ablations_need_the_cnap_agent():
+    config = cnap_config(planning="zeroed")
+    with pytest.raises(ConfigError, match="agent.planning"):
+        validate(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="ppo")))
+    with pytest.raises(ConfigError, match="agent.planning"):
+        validate(cnap_config(planning="off"))

@@ -1,9 +1,9 @@
-import jax
+"""GAE with time-limit bootstrapping and the clipped PPO loss, by hand and against a Python loop."""
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cnap_jax.agents import distributions
 from cnap_jax.training.losses import compute_gae, ppo_loss
 
 
@@ -82,14 +82,3 @@ def test_ppo_loss_unclipped_value():
     )
     assert terms.value == pytest.approx(0.5)
     assert terms.policy == pytest.approx(-1.0)
-
-
-def test_factorized_categorical():
-    logits = jnp.log(jnp.array([[0.2, 0.8], [0.5, 0.5], [0.1, 0.9]]))
-    bins = jnp.array([1, 0, 0])
-    assert distributions.log_prob(logits, bins) == pytest.approx(np.log(0.8 * 0.5 * 0.1), rel=1e-5)
-    per_dim = [-(0.2 * np.log(0.2) + 0.8 * np.log(0.8)), np.log(2.0), -(0.1 * np.log(0.1) + 0.9 * np.log(0.9))]
-    assert distributions.entropy(logits) == pytest.approx(sum(per_dim), rel=1e-5)
-    np.testing.assert_array_equal(distributions.mode(logits), [1, 0, 1])
-    samples = jax.vmap(distributions.sample, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 4000), logits)
-    np.testing.assert_allclose(samples.mean(axis=0), [0.8, 0.5, 0.9], atol=0.03)

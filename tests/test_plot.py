@@ -1,3 +1,5 @@
+"""`python -m cnap_jax.plot`: runs on one figure, seeds pooled, lanes runs split by sampler, refusals in one sentence."""
+
 import shutil
 
 import matplotlib.image
@@ -5,11 +7,11 @@ import numpy as np
 
 from cnap_jax import plot
 from cnap_jax.config import AgentConfig, TrainConfig
-from tiny_runs import reference_run, write_run
+from tiny_runs import write_run
 
 
-def test_plot_cli_draws_runs_on_one_figure(tmp_path_factory, tmp_path, capsys):
-    run_dir = reference_run(tmp_path_factory).run_dir
+def test_plot_cli_draws_runs_on_one_figure(reference_run, tmp_path, capsys):
+    run_dir = reference_run.run_dir
     second = tmp_path / "second"
     shutil.copytree(run_dir, second)
     out = tmp_path / "curves.png"
@@ -24,8 +26,8 @@ def test_plot_cli_draws_runs_on_one_figure(tmp_path_factory, tmp_path, capsys):
     assert "a (2 seed(s)), b (2 seed(s))" in capsys.readouterr().out
 
 
-def test_curves_pool_seeds_and_refuse_mismatched_runs(tmp_path_factory, tmp_path, capsys):
-    run_dir = reference_run(tmp_path_factory).run_dir
+def test_curves_pool_seeds_and_refuse_mismatched_runs(reference_run, tmp_path, capsys):
+    run_dir = reference_run.run_dir
     curves, envs = plot.curves_from_runs([run_dir, run_dir])
     steps, returns = curves["PPO"]
     assert envs == ["mountaincar"] and returns.shape == (4, len(steps))
@@ -54,9 +56,9 @@ def test_a_lanes_run_draws_one_curve_per_sampler(tmp_path):
     np.testing.assert_array_equal(curves["CNAP manual_gaussian"][0], [2048, 4096])
 
 
-def test_plot_names_a_file_that_does_not_read_and_refuses_no_runs(tmp_path_factory, tmp_path, capsys):
+def test_plot_names_a_file_that_does_not_read_and_refuses_no_runs(reference_run, tmp_path, capsys):
     broken = tmp_path / "broken"
-    shutil.copytree(reference_run(tmp_path_factory).run_dir, broken)
+    shutil.copytree(reference_run.run_dir, broken)
     (broken / "config.json").write_text("{not json")
     out = tmp_path / "curves.png"
     assert plot.main([str(broken), "--out", str(out)]) == 2

@@ -7,6 +7,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -14,20 +15,14 @@ from cnap_jax.cli import main
 from cnap_jax.runs.run_lock import LOCK_FILE, RunLocked, hold_run_folder
 from tiny_runs import TINY_ARGS
 
-HOLDER = """
-import sys, time
-from cnap_jax.runs.run_lock import hold_run_folder
-with hold_run_folder(sys.argv[1]):
-    print("held", flush=True)
-    time.sleep(600)
-"""
+HOLDER = Path(__file__).parent / "scripts" / "hold_run_folder.py"
 
 
 @pytest.fixture
 def held_folder(tmp_path):
     """A run folder whose lock another process holds; yields (folder, that process)."""
     run_dir = tmp_path / "run"
-    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(run_dir)], stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen([sys.executable, str(HOLDER), str(run_dir)], stdout=subprocess.PIPE, text=True)
     assert holder.stdout.readline() == "held\n"
     yield run_dir, holder
     holder.kill()

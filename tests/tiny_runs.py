@@ -1,4 +1,4 @@
-"""A tiny MountainCar run of the training CLI, shared by the checkpoint, evaluation and plot tests, and fabricated run folders."""
+"""Tiny configs and runs shared by the tests: the tiny MountainCar run of the training CLI (conftest's `reference_run`), fabricated run folders."""
 
 import csv
 import dataclasses
@@ -11,11 +11,12 @@ import numpy as np
 import tyro
 
 from cnap_jax.cli import TrainArgs, prepare_new_run
-from cnap_jax.config import TrainConfig
+from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
 from cnap_jax.runs.run_folder import abstract_train_state
+from cnap_jax.runs.run_lock import LOCK_FILE
 from cnap_jax.runs.training_run import train_run
 from cnap_jax.training.checkpoints import config_to_json, restore_latest
-from cnap_jax.training.loop import Trainer
+from cnap_jax.training.loop import Trainer, make_train
 from cnap_jax.training.records import TrainState
 
 NUM_UPDATES = 30
@@ -42,17 +43,11 @@ class ReferenceRun:
     states: TrainState
 
 
-_trained: dict[str, ReferenceRun] = {}
-
-
-def reference_run(tmp_path_factory) -> ReferenceRun:
-    """The tiny run, trained once per test session."""
-    if "reference" not in _trained:
-        out = tmp_path_factory.mktemp("reference")
-        trainer, run_dir, settings = prepare_new_run(tyro.cli(TrainArgs, args=[*TINY_ARGS, "--out", str(out), "--name", "run"]))
-        states, _ = train_run(trainer, run_dir, settings)
-        _trained["reference"] = ReferenceRun(run_dir=run_dir, trainer=trainer, states=jax.device_get(states))
-    return _trained["reference"]
+def train_reference_run(out: Path) -> ReferenceRun:
+    """Trains the tiny run (`TINY_ARGS`) into `out / "run"`; conftest's `reference_run` does so once per test process."""
+    trainer, run_dir, settings = prepare_new_run(tyro.cli(TrainArgs, args=[*TINY_ARGS, "--out", str(out), "--name", "run"]))
+    states, _ = train_run(trainer, run_dir, settings)
+    return ReferenceRun(run_dir=run_dir, trainer=trainer, states=jax.device_get(states))
 
 
 def saved_steps(run_dir: Path) -> list[int]:
@@ -107,3 +102,47 @@ def problem_lines(stderr: str) -> list[str]:
     """The errors, warnings and tracebacks in what a command printed to stderr, not its progress lines."""
     lines = stderr.replace("\r", "\n").splitlines()
     return [line for line in lines if line.startswith(("error", "warning", "Traceback", "ERROR", "WARNING"))]
+
+
+def cnap_config(sampler="manual_gaussian", **agent_changes) -> TrainConfig:
+    """A tiny CNAP config on MountainCar: 2 updates of 4 envs x 8 steps, episodes of 6 steps."""
+    agent = AgentConfig(
+        kind="cnap", num_bins=5, hidden_size=8, embedding_size=8, sampler=sampler, num_neighbours=3,
+        transition_hidden_size=8,
+    )
+    return TrainConfig(
+        env="mountaincar",
+        episode_length=6,
+        agent=dataclasses.replace(agent, **agent_changes),
+        ppo=PPOConfig(total_steps=2 * 4 * 8, num_envs=4, unroll_length=8, num_epochs=2, num_minibatches=2),
+    )
+
+
+def tiny_config(env: str = "mountaincar", **ppo_changes) -> TrainConfig:
+    """A tiny PPO config: 2 updates of 4 envs x 8 steps, episodes of 6 steps."""
+    ppo = PPOConfig(
+        total_steps=2 * 4 * 8, num_envs=4, unroll_length=8, num_epochs=2, num_minibatches=2,
+        learning_rate=1e-3, entropy_coef=0.01,
+    )
+    return TrainConfig(
+        env=env,
+        episode_length=6,
+        agent=AgentConfig(num_bins=5, hidden_size=8, embedding_size=8),
+        ppo=dataclasses.replace(ppo, **ppo_changes),
+    )
+
+
+def train_two_seeds(config: TrainConfig):
+    """`(trainer, (states, metrics))` of `config` trained for two seeds under `jax.vmap`."""
+    trainer = make_train(config)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    return trainer, jax.jit(jax.vmap(trainer.train))(keys)
+
+
+def folder_snapshot(path):
+    """Every file under path with its bytes, but the lock file that a refused process leaves empty."""
+    return {
+        str(file.relative_to(path)): file.read_bytes()
+        for file in sorted(path.rglob("*"))
+        if file.is_file() and file.name != LOCK_FILE
+    }

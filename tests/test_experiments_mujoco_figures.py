@@ -1,10 +1,7 @@
-"""`experiments/mujoco_figures.py` (which runs it trains, how its report reads a lanes run) and `experiments/mountaincar.py`'s rows."""
+"""`experiments/mujoco_figures.py`: which runs it trains, how its report reads a lanes run, its figures from earlier curves."""
 
 import dataclasses
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import matplotlib.image
 import numpy as np
@@ -12,21 +9,11 @@ import numpy as np
 from cnap_jax.config import AgentConfig, TrainConfig
 from tiny_runs import write_run
 
-EXPERIMENTS = Path(__file__).parents[1] / "experiments"
 FOUR_SAMPLERS = ("manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling")
 
 
-def load_script(name="mujoco_figures"):
-    """A script of experiments/ as the module `experiments_NAME`."""
-    spec = importlib.util.spec_from_file_location(f"experiments_{name}", EXPERIMENTS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # Its dataclasses look their module up there.
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
-    script = load_script()
+def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path, load_experiment):
+    script = load_experiment("mujoco_figures")
     runs = tmp_path / "runs"
     summary = lambda mean: {mode: {"mean": mean, "std": 1.0} for mode in ("greedy", "sampled")}  # noqa: E731
     lanes_config = TrainConfig(env="humanoid", agent=AgentConfig(kind="cnap", lane_samplers=FOUR_SAMPLERS), num_seeds=8)
@@ -60,8 +47,8 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path):
     assert matplotlib.image.imread(tmp_path / "results" / "figure5.png").shape[:2] == (385, 1760)
 
 
-def test_mujoco_figure_draws_from_the_curves_csvs_of_earlier_reports(tmp_path):
-    script = load_script()
+def test_mujoco_figure_draws_from_the_curves_csvs_of_earlier_reports(tmp_path, load_experiment):
+    script = load_experiment("mujoco_figures")
     header = "env,agent,seed,update,env_steps,episode_return\n"
     rows = lambda agent, returns: "".join(  # noqa: E731
         f"swimmer,{agent},{seed},{update + 1},{2048 * (update + 1)},{value}\n"
@@ -91,8 +78,8 @@ class FinishedProcess:
         return self.returncode
 
 
-def test_mujoco_train_gives_its_runs_a_shared_compilation_cache(tmp_path, monkeypatch):
-    script = load_script()
+def test_mujoco_train_gives_its_runs_a_shared_compilation_cache(tmp_path, monkeypatch, load_experiment):
+    script = load_experiment("mujoco_figures")
     environments = []
     monkeypatch.setattr(script.subprocess, "Popen", lambda command, env, **_: environments.append(env) or FinishedProcess())
     monkeypatch.setattr(script.time, "sleep", lambda seconds: None)
@@ -107,19 +94,3 @@ def test_mujoco_train_gives_its_runs_a_shared_compilation_cache(tmp_path, monkey
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "own_cache"))
     script.train(args)
     assert environments[-1]["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "own_cache")
-
-
-def test_mountaincar_rows_keep_their_keys_and_build_their_ablations():
-    script = load_script("mountaincar")
-    assert script.Variant("cnap_r", 10).key == "cnap_r/10/1"  # As in the 10-seed store.
-    zeroed = script.Variant("cnap_r", 10, planning="zeroed")
-    assert zeroed.key == "cnap_r/10/1/planning=zeroed" and zeroed.changes == "planning zeroed"
-    keys = [variant.key for _, variants in script.TABLES.values() for variant in variants]
-    assert len(set(keys)) == len({variant for _, variants in script.TABLES.values() for variant in variants})
-    baseline = script.Variant("ppo_transe", 10).config(seeds=2, eval_episodes=3, seed=0)
-    assert (baseline.agent.kind, baseline.agent.planning, baseline.agent.pretrain_episodes) == ("cnap", "none", 1000)
-    authors_b = script.TABLES["authors"][1][1].config(seeds=2, eval_episodes=3, seed=0)
-    assert (authors_b.agent.executor, authors_b.agent.policy_head_init, authors_b.ppo.gae_lambda) == ("cartpole_tree", "pytorch", 1.0)
-    assert script.Variant("cnap_b", 10, preset="authors").ppo_reference == script.Variant("ppo", 10, preset="authors")
-    row = script.Row(0.0, 0.0, [0.0, 1.0], [0.0, 0.0], [0, 0], 1.0, "cpu", training_rollout_means=[[-3.0, 2.0, float("nan")], [1.0, -1.0, 0.5]])
-    np.testing.assert_array_equal(script.authors_reading(row), [2.0, 1.0])

@@ -1,34 +1,19 @@
+"""`make_train`: short runs of PPO and CNAP, seeds under vmap, the scan bodies alone, bootstrapping, sampler lanes, learning."""
+
 import dataclasses
 import functools
+import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cnap_jax.config import MUJOCO_ENVS, AgentConfig, PPOConfig, TrainConfig, preset
+from cnap_jax.config import MUJOCO_ENVS, SAMPLERS, ConfigError, preset
+from cnap_jax.runs.run_folder import train_keys
+from cnap_jax.training.checkpoints import config_from_json, config_to_json
 from cnap_jax.training.loop import bootstrap_values, make_batch, make_train, rollout_step, train_iteration
-from cnap_jax.training.seeds import vmap_seeds
-
-
-def tiny_config(env: str = "mountaincar", **ppo_changes) -> TrainConfig:
-    ppo = PPOConfig(
-        total_steps=2 * 4 * 8, num_envs=4, unroll_length=8, num_epochs=2, num_minibatches=2,
-        learning_rate=1e-3, entropy_coef=0.01,
-    )
-    return TrainConfig(
-        env=env,
-        episode_length=6,
-        agent=AgentConfig(num_bins=5, hidden_size=8, embedding_size=8),
-        ppo=dataclasses.replace(ppo, **ppo_changes),
-    )
-
-
-@functools.cache
-def trained(env: str):
-    trainer = make_train(tiny_config(env))
-    keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    return trainer, jax.jit(jax.vmap(trainer.train))(keys)
+from tiny_runs import cnap_config, tiny_config, train_two_seeds
 
 
 def assert_finite_tree(tree):
@@ -37,8 +22,8 @@ def assert_finite_tree(tree):
             assert np.isfinite(np.asarray(leaf)).all()
 
 
-def check_short_train(env: str):
-    trainer, (state, metrics) = trained(env)
+def check_short_train(trainer, trained):
+    state, metrics = trained
     assert_finite_tree(state.params)
     assert_finite_tree(state.obs_stats)
     num_updates = trainer.config.ppo.num_updates
@@ -53,22 +38,22 @@ def check_short_train(env: str):
     np.testing.assert_array_equal(state.update, [num_updates, num_updates])
 
 
-def test_short_train_mountaincar():
-    check_short_train("mountaincar")
+def test_short_train_mountaincar(tiny_mountaincar_run):
+    check_short_train(*tiny_mountaincar_run)
 
 
 def test_short_train_swimmer():
-    check_short_train("swimmer")
+    check_short_train(*train_two_seeds(tiny_config("swimmer")))
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("env", [name for name in MUJOCO_ENVS if name != "swimmer"])
 def test_short_train_mujoco(env):
-    check_short_train(env)
+    check_short_train(*train_two_seeds(tiny_config(env)))
 
 
-def test_vmapped_seeds_differ_and_repeat():
-    trainer, (state, metrics) = trained("mountaincar")
+def test_vmapped_seeds_differ_and_repeat(tiny_mountaincar_run):
+    trainer, (state, _) = tiny_mountaincar_run
     first = jax.tree.leaves(jax.tree.map(lambda x: x[0], state.params))
     second = jax.tree.leaves(jax.tree.map(lambda x: x[1], state.params))
     assert any(not np.allclose(a, b) for a, b in zip(first, second))
@@ -81,18 +66,6 @@ def test_vmapped_seeds_differ_and_repeat():
     alone, _ = jax.jit(trainer.train)(jax.random.split(jax.random.PRNGKey(0), 2)[0])
     for a, b in zip(jax.tree.leaves(alone.params), first):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-
-
-def test_vmap_seeds_equals_vmap_for_one_and_two_seeds():
-    trainer, (state, _) = trained("mountaincar")
-    keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    one, _ = jax.jit(vmap_seeds(trainer.train))(keys[:1])
-    assert all(leaf.shape[0] == 1 for leaf in jax.tree.leaves(one))
-    for a, b in zip(jax.tree.leaves(one.params), jax.tree.leaves(state.params)):
-        np.testing.assert_allclose(a[0], b[0], rtol=1e-5, atol=1e-6)
-    two, _ = jax.jit(vmap_seeds(trainer.train))(keys)
-    for a, b in zip(jax.tree.leaves(two.params), jax.tree.leaves(state.params)):
-        np.testing.assert_array_equal(a, b)
 
 
 def test_scan_bodies_run_alone():
@@ -165,3 +138,72 @@ def test_baseline_learns_to_save_action_cost_on_mountaincar():
     first, last = returns[:, 0], returns[:, -1]
     assert (first < -25).all(), first
     assert (last > -8).all(), last
+
+
+def test_ppo_ratio_is_one_at_first_minibatch_and_executor_is_frozen():
+    trainer = make_train(cnap_config("learned_sampling", gnn_steps=2))
+    assert "processor" not in trainer.agent.init(jax.random.PRNGKey(0), 2)["params"]
+    frozen_before = jax.tree.map(np.array, trainer.agent.processor_params)
+    state = trainer.init(jax.random.PRNGKey(3))
+    iteration = jax.jit(
+        functools.partial(
+            train_iteration, agent=trainer.agent, env=trainer.env, optimizer=trainer.optimizer, config=trainer.config
+        )
+    )
+    new_state, metrics = iteration(state, None)
+    # The stored per-transition keys replay the very trees that acted.
+    assert float(metrics["loss/first_ratio_max_deviation"]) < 1e-5
+    assert float(metrics["loss/first_ratio_mean"]) == pytest.approx(1.0, abs=1e-6)
+    for before, after in zip(jax.tree.leaves(frozen_before), jax.tree.leaves(trainer.agent.processor_params)):
+        np.testing.assert_array_equal(before, after)
+    changed = jax.tree.map(lambda a, b: not np.allclose(a, b), state.params, new_state.params)
+    assert all(jax.tree.leaves(changed["params"]["transition"]))
+    for name in ("loss/transition_pos", "loss/transition_neg", "train/sampler_distinct_fraction"):
+        assert np.isfinite(metrics[name]), name
+
+
+# Two samplers in the default suite, every sampler with -m slow (each train compiles ~15 s).
+@pytest.mark.parametrize(
+    "sampler",
+    [s if s in ("expand_all", "learned_sampling") else pytest.param(s, marks=pytest.mark.slow) for s in SAMPLERS],
+)
+def test_short_cnap_train_per_sampler(sampler):
+    trainer = make_train(cnap_config(sampler))
+    state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
+    assert np.isfinite(metrics["loss/total"]).all()
+    assert np.isfinite(metrics["loss/transition_pos"]).all()
+    for leaf in jax.tree.leaves(state.params):
+        assert np.isfinite(leaf).all()
+
+
+def test_sampler_lanes_train_each_seed_as_its_sampler_alone():
+    samplers_in_lanes = ("manual_gaussian", "learned_sampling")
+    config = dataclasses.replace(cnap_config(lane_samplers=samplers_in_lanes), num_seeds=2)
+    assert {name: list(seeds) for name, seeds in config.seeds_by_sampler().items()} == {"manual_gaussian": [0], "learned_sampling": [1]}
+    assert config_from_json(json.loads(json.dumps(config_to_json(config)))) == config  # Tuples survive config.json.
+    # Every lane has the keys of a one-sampler run of its seeds.
+    one_sampler = dataclasses.replace(config, agent=dataclasses.replace(config.agent, lane_samplers=()), num_seeds=1)
+    np.testing.assert_array_equal(train_keys(config), np.tile(train_keys(one_sampler), (2, 1)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    lanes = make_train(config)
+    initial = jax.jit(lanes.init_seeds)(keys)
+    trained, metrics = jax.jit(lanes.train_seeds)(keys)
+    np.testing.assert_array_equal(trained.params["lanes"]["sampler_choice"], [[1.0, 0.0], [0.0, 1.0]])
+    # The manual-Gaussian seed never used the learned sampler: its layer got no update.
+    np.testing.assert_array_equal(
+        trained.params["params"]["sampler_logits"]["kernel"][0], initial.params["params"]["sampler_logits"]["kernel"][0]
+    )
+    for seed, sampler in enumerate(samplers_in_lanes):
+        alone_state, alone_metrics = jax.jit(make_train(cnap_config(sampler)).train)(keys[seed])
+        for path, leaf in jax.tree_util.tree_leaves_with_path(alone_state.params):
+            lane_leaf = functools.reduce(lambda tree, entry: tree[entry.key], path, trained.params)[seed]
+            np.testing.assert_allclose(lane_leaf, leaf, rtol=1e-4, atol=1e-6, err_msg=f"{sampler}: {path}")
+        np.testing.assert_allclose(metrics["loss/total"][seed], alone_metrics["loss/total"], rtol=1e-4, atol=1e-6)
+
+
+def test_a_lanes_trainer_needs_each_seed_s_lane():
+    trainer = make_train(dataclasses.replace(cnap_config(lane_samplers=("manual_gaussian", "uniform")), num_seeds=2))
+    with pytest.raises(ConfigError, match="init_seeds"):
+        jax.eval_shape(trainer.init, jax.random.PRNGKey(0))
+    with pytest.raises(ConfigError, match="multiple"):
+        trainer.lanes(3)

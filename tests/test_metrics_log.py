@@ -1,3 +1,5 @@
+"""`metrics.csv` and TensorBoard hold every metric per seed; a resumed logger drops what came after its checkpoint; W&B is optional."""
+
 import builtins
 import dataclasses
 import json
@@ -16,7 +18,7 @@ from cnap_jax.runs.training_run import train_run
 from cnap_jax.training import loop
 from cnap_jax.training.checkpoints import CheckpointSettings
 from cnap_jax.training.metrics_log import RunLogger, read_metrics
-from tiny_runs import NUM_UPDATES, reference_run
+from tiny_runs import NUM_UPDATES
 
 
 def read_scalars(folder) -> dict[str, dict[int, float]]:
@@ -33,8 +35,8 @@ def read_scalars(folder) -> dict[str, dict[int, float]]:
     return scalars
 
 
-def test_tensorboard_and_csv_hold_every_metric_per_seed(tmp_path_factory):
-    reference = reference_run(tmp_path_factory)
+def test_tensorboard_and_csv_hold_every_metric_per_seed(reference_run):
+    reference = reference_run
     metrics = read_metrics(reference.run_dir)
     np.testing.assert_array_equal(metrics["update"], np.arange(1, NUM_UPDATES + 1))
     assert metrics["loss/total"].shape == (2, NUM_UPDATES)

@@ -1,23 +1,20 @@
 """What the commands show a user around their work: their names, a quiet start, durations, defaults."""
 
+import contextlib
 import dataclasses
+import io
+import json
+import shutil
 import subprocess
 import sys
-from pathlib import Path
 from types import SimpleNamespace
 
-import jax
 import pytest
 import tyro
 
 from cnap_jax import cli, evaluate, plot
-from cnap_jax.config import ConfigError, preset
-from cnap_jax.gnn_executor.imitation import PretrainConfig
-from cnap_jax.progress import format_duration, phase
-from cnap_jax.runs.run_folder import abstract_train_state
-from cnap_jax.training import chunked
-from cnap_jax.training.checkpoints import restore_latest
-from tiny_runs import reference_run
+from cnap_jax.config import SAMPLERS, ConfigError, preset
+from tiny_runs import NUM_UPDATES, folder_snapshot
 
 
 @pytest.mark.parametrize("module", [cli, evaluate, plot], ids=["train", "evaluate", "plot"])
@@ -31,16 +28,6 @@ def test_commands_name_themselves_as_they_are_run(module, capsys):
 def test_importing_the_commands_prints_nothing():
     imported = subprocess.run([sys.executable, "-c", "import cnap_jax.cli, cnap_jax.evaluate"], capture_output=True, text=True)
     assert (imported.stdout, imported.stderr) == ("", "")
-
-
-def test_reading_a_run_logs_no_read_only_notice(tmp_path_factory, caplog):
-    restore_latest(reference_run(tmp_path_factory).run_dir, abstract_train_state)
-    assert not [record for record in caplog.records if "read only" in record.getMessage()]
-
-
-def test_pretrain_writes_under_the_working_folder_unless_told_otherwise():
-    assert PretrainConfig(graph="binary").out_dir == Path("executors") / "binary"
-    assert PretrainConfig(out=Path("elsewhere")).out_dir == Path("elsewhere")
 
 
 def test_the_ablation_flags_reach_the_config_and_cnap_only_ones_are_refused_for_ppo():
@@ -66,12 +53,37 @@ def test_the_header_says_how_total_steps_was_rounded_and_that_paper_mujoco_is_lo
     assert "rounded" not in capsys.readouterr().out
 
 
-def test_phases_and_the_first_chunk_say_how_long_things_take(capsys):
-    with phase("compiling"):
-        pass
-    assert capsys.readouterr().err == "compiling...\ncompiling: 0 s\n"
-    config = preset("mountaincar", "paper")
-    assert chunked._estimate(config, chunk=1, chunk_seconds=2.0, remaining_updates=20) == (
-        f"first chunk: 2,498 steps/s; training should take about 40 s on this {jax.devices()[0].device_kind} device"
+def test_training_command_help_names_every_sampler():
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed), pytest.raises(SystemExit):
+        cli.main(["--help"])
+    help_text = printed.getvalue()
+    assert "--sampler" in help_text
+    assert [name for name in SAMPLERS if name not in help_text] == []
+
+
+def test_resuming_a_finished_run_says_so_and_changes_nothing(tmp_path, reference_run, capsys):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run.run_dir, run_dir)
+    before = folder_snapshot(run_dir)
+    capsys.readouterr()
+    assert cli.main(["--resume", str(run_dir)]) == 0
+    assert capsys.readouterr().out.endswith(
+        f"{run_dir} has finished all {NUM_UPDATES} updates and its eval.json is left as it is; evaluate it again with: "
+        f"python -m cnap_jax.evaluate {run_dir} --episodes 5\n"
     )
-    assert [format_duration(seconds) for seconds in (42, 725, 12000)] == ["42 s", "12 min 5 s", "3 h 20 min"]
+    assert folder_snapshot(run_dir) == before
+
+
+@pytest.mark.slow  # About 2 minutes on a 2-core CPU.
+def test_cli_finishes_on_humanoid_with_two_seeds(tmp_path):
+    """Seed-vmapped MJX programs once hung on the 2-core CPU at their first host copy; the
+    cause was the batched QR of the orthogonal initializer (`cnap_jax.networks.orthogonal`)."""
+    command = [
+        sys.executable, "-m", "cnap_jax.train", "--env", "humanoid", "--preset", "paper", "--seeds", "2",
+        "--num-envs", "32", "--unroll-length", "4", "--epochs", "1", "--minibatches", "2", "--total-steps", "256",
+        "--episode-length", "20", "--eval-episodes", "1", "--out", str(tmp_path), "--name", "humanoid",
+    ]
+    completed = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert completed.returncode == 0, completed.stderr[-2000:]
+    assert json.loads((tmp_path / "humanoid" / "eval.json").read_text())["greedy"]["episodes"] == 2

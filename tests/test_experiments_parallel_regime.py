@@ -3,7 +3,6 @@
 import csv
 import dataclasses
 import functools
-import importlib.util
 import json
 import subprocess
 import sys
@@ -25,16 +24,6 @@ BATCH = 2048
 UPDATES = 40
 CHECKPOINT_EVERY = 4
 """With 40 updates, chunks of 2 updates (`cnap_jax.training.chunked.chunk_size`)."""
-
-
-def load_script():
-    """The script as a module."""
-    spec = importlib.util.spec_from_file_location("experiments_parallel_regime", EXPERIMENTS / "parallel_regime.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # Its dataclasses look their module up there.
-    spec.loader.exec_module(module)
-    return module
-
 
 def log_process(run_dir: Path, updates: range, compile_seconds: float, suffix: str) -> None:
     """The events of one training process: its first chunk ends `compile_seconds` + 2 s after it starts, then 1 s per update."""
@@ -84,8 +73,8 @@ def row(section: str, start: str) -> str:
     return next(line for line in section.splitlines() if line.startswith(start))
 
 
-def test_units_are_queued_in_order_and_resume_only_with_a_checkpoint(tmp_path):
-    script = load_script()
+def test_units_are_queued_in_order_and_resume_only_with_a_checkpoint(tmp_path, load_experiment):
+    script = load_experiment("parallel_regime")
     args = script.Args(command="train", envs=("humanoid", "ant"), runs_dir=tmp_path)
     names = [script.unit_name(*unit) for unit in script.units(args)]
     assert names[:6] == ["humanoid-ppo", "humanoid-manual_gaussian", "humanoid-brax-seed0", "humanoid-brax-seed1",
@@ -106,16 +95,12 @@ def test_units_are_queued_in_order_and_resume_only_with_a_checkpoint(tmp_path):
 
 def test_train_does_not_import_rliable(tmp_path):
     """The GPU machine has no rliable: only `report` may import cnap_jax.stats."""
-    check = ("import importlib.util, sys; "
-             f"spec = importlib.util.spec_from_file_location('script', {str(EXPERIMENTS / 'parallel_regime.py')!r}); "
-             "script = importlib.util.module_from_spec(spec); sys.modules['script'] = script; spec.loader.exec_module(script); "
-             f"script.train(script.Args(command='train', agents=(), runs_dir=script.Path({str(tmp_path)!r}))); "
-             "assert 'rliable' not in sys.modules, 'rliable imported'")
-    subprocess.run([sys.executable, "-c", check], check=True, cwd=EXPERIMENTS.parent)
+    script = Path(__file__).parent / "scripts" / "train_without_rliable.py"
+    subprocess.run([sys.executable, str(script), str(tmp_path)], check=True, cwd=EXPERIMENTS.parent)
 
 
-def test_timeline_takes_compilation_out_of_each_process(tmp_path):
-    script = load_script()
+def test_timeline_takes_compilation_out_of_each_process(tmp_path, load_experiment):
+    script = load_experiment("parallel_regime")
     run_dir = fabricate_run(tmp_path, "humanoid", "ppo", 0.0)
     seconds, compile_seconds = script.training_timeline(run_dir, UPDATES, BATCH, CHECKPOINT_EVERY)
     # One second per update at the end of each chunk of 2, the second process's updates 21-24 counted once.
@@ -124,8 +109,8 @@ def test_timeline_takes_compilation_out_of_each_process(tmp_path):
     np.testing.assert_allclose(compile_seconds, [8.0, 3.0], atol=0.05)
 
 
-def test_report_compares_at_equal_steps_and_equal_wall_clock(tmp_path, monkeypatch):
-    script = load_script()
+def test_report_compares_at_equal_steps_and_equal_wall_clock(tmp_path, monkeypatch, load_experiment):
+    script = load_experiment("parallel_regime")
     for name in ("mean", "iqm", "probability_of_improvement"):
         # rliable's probability of improvement takes seconds per interval at the default replications.
         monkeypatch.setattr(stats, name, functools.partial(getattr(stats, name), reps=200))

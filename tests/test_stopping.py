@@ -1,0 +1,74 @@
+"""Signals and time limits: the run stops with a checkpoint, and the resumed run equals an uninterrupted one bit for bit."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from cnap_jax.cli import main
+from cnap_jax.training.stopping import TIME_LIMIT_EXIT_CODE
+from tiny_runs import NUM_UPDATES, TINY_ARGS, assert_trees_equal, final_state, saved_steps, xla_cache_env
+
+
+@pytest.mark.parametrize(
+    "signal_number, exit_code",
+    [
+        (signal.SIGKILL, -signal.SIGKILL),
+        (signal.SIGTERM, 128 + signal.SIGTERM),
+        pytest.param(signal.SIGINT, 128 + signal.SIGINT, marks=pytest.mark.slow),  # SIGTERM's path, another exit code.
+    ],
+    ids=["SIGKILL", "SIGTERM", "SIGINT"],
+)
+def test_a_signal_then_resume_equals_uninterrupted_run(tmp_path, tmp_path_factory, reference_run, signal_number, exit_code):
+    reference = reference_run.run_dir
+    run_dir = tmp_path / "run"
+    env = xla_cache_env(tmp_path_factory.getbasetemp() / "xla_cache")
+    log = (tmp_path / "killed.log").open("w")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "cnap_jax.train", *TINY_ARGS, "--out", str(tmp_path), "--name", "run"],
+        env=env, stdout=log, stderr=subprocess.STDOUT,
+    )
+    deadline = time.monotonic() + 300
+    # Signal as soon as a checkpoint after some training exists (update 0 is saved before any).
+    while not [step for step in saved_steps(run_dir) if step > 0]:
+        assert process.poll() is None, (tmp_path / "killed.log").read_text()
+        assert time.monotonic() < deadline, "no checkpoint within 300 s"
+        time.sleep(0.01)
+    process.send_signal(signal_number)
+    assert process.wait() == exit_code
+    stopped_at = max(saved_steps(run_dir))
+    assert 0 < stopped_at < NUM_UPDATES, "the run was not interrupted in the middle"
+    if signal_number != signal.SIGKILL:
+        last_line = (tmp_path / "killed.log").read_text().splitlines()[-1]
+        assert last_line == (
+            f"stopped by {signal.Signals(signal_number).name} after update {stopped_at} of {NUM_UPDATES}; checkpoint "
+            f"{run_dir / 'checkpoints' / str(stopped_at)} saved. Continue with: python -m cnap_jax.train --resume {run_dir}"
+        )
+        assert not list((run_dir / "checkpoints").glob("*.orbax-checkpoint-tmp*")), "a half-written checkpoint"
+
+    resumed = subprocess.run(
+        [sys.executable, "-m", "cnap_jax.train", "--resume", str(run_dir)],
+        env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming {run_dir} from checkpoint {stopped_at} " in resumed.stdout
+
+    assert_trees_equal(final_state(reference), final_state(run_dir))
+    assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
+    evaluation = lambda folder: {mode: json.loads((folder / "eval.json").read_text())[mode] for mode in ("greedy", "sampled")}  # noqa: E731
+    assert evaluation(run_dir) == evaluation(reference)
+
+
+def test_a_time_limit_stops_with_a_checkpoint_and_the_resumed_run_equals_an_uninterrupted_one(tmp_path, reference_run, capsys):
+    reference = reference_run.run_dir
+    run_dir = tmp_path / "run"
+    capsys.readouterr()
+    assert main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run", "--time-limit", "0"]) == TIME_LIMIT_EXIT_CODE
+    assert capsys.readouterr().err.splitlines()[-1].startswith(f"stopped by the time limit after update 0 of {NUM_UPDATES}; ")
+    assert saved_steps(run_dir) == [0]
+    assert main(["--resume", str(run_dir)]) == 0
+    assert_trees_equal(final_state(reference), final_state(run_dir))
+    assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
