@@ -31,7 +31,9 @@ def mounted_tmpfs(path, options: str):
 
 
 def test_a_full_disk_says_so_once_and_the_run_resumes_when_space_is_freed(tmp_path, capfd):
-    with mounted_tmpfs(tmp_path / "disk", "size=600k") as disk:
+    # Three checkpoints of the tiny run and its logs take about 400 kB: whenever orbax removes
+    # the oldest of four, the disk fills before the run ends (at 600 kB it could finish).
+    with mounted_tmpfs(tmp_path / "disk", "size=400k") as disk:
         capfd.readouterr()
         assert cli.main([*TINY_ARGS, "--out", str(disk), "--name", "run"]) == 1
         lines = problem_lines(capfd.readouterr().err)
