@@ -1,19 +1,46 @@
 """Settings and fixtures shared by every test process."""
 
+import functools
 import importlib.util
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 # pytest runs two worker processes (see pyproject.toml); on a GPU machine the first would
 # otherwise reserve most of the device's memory and leave the second none.
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
+# One persistent compilation cache for the whole session: the main process makes it, and the
+# pytest workers, the training processes that tests start and the notebooks' kernels inherit it.
+# The tests compile the same tiny programs again and again (a new trainer, resuming, another
+# command on the same run); XLA's cached executable is the one it would compile again, so the
+# cache changes no result. A cache the user set is used as it is, and kept.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="cnap_jax_tests_xla_cache_")
+    os.environ["CNAP_JAX_TESTS_OWN_CACHE"] = os.environ["JAX_COMPILATION_CACHE_DIR"]
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+import jax  # noqa: E402
 import pytest  # noqa: E402
 
 from tiny_runs import ReferenceRun, tiny_config, train_reference_run, train_two_seeds  # noqa: E402
 
+# Read again in case something imported jax before this file set the environment.
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]))
+
 EXPERIMENTS = Path(__file__).parents[1] / "experiments"
+
+
+def pytest_unconfigure(config):
+    """The main process removes the cache it made, once the workers have ended."""
+    own = os.environ.get("CNAP_JAX_TESTS_OWN_CACHE")
+    if own and "PYTEST_XDIST_WORKER" not in os.environ and own == os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        shutil.rmtree(own, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
@@ -43,3 +70,12 @@ def load_experiment():
         return module
 
     return load
+
+
+@pytest.fixture
+def few_bootstrap_replications(monkeypatch):
+    """`cnap_jax.stats`' intervals from 200 bootstrap replications: rliable's default takes seconds per interval."""
+    from cnap_jax import stats  # Here only: rliable takes seconds to import.
+
+    for name in ("mean", "iqm", "probability_of_improvement"):
+        monkeypatch.setattr(stats, name, functools.partial(getattr(stats, name), reps=200))

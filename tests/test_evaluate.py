@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cnap_jax import evaluate
-from tiny_runs import TINY_ARGS, problem_lines, xla_cache_env
+from tiny_runs import TINY_ARGS, problem_lines
 
 
 def test_evaluate_cli_reproduces_the_run_s_evaluation_and_draws_frames(reference_run, tmp_path, capsys):
@@ -48,14 +48,13 @@ def test_evaluate_cli_on_a_folder_without_checkpoints(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_evaluate_cli_renders_a_mujoco_run(tmp_path):
-    env = xla_cache_env(tmp_path / "xla_cache")
     args = [*TINY_ARGS[TINY_ARGS.index("--seeds"):], "--env", "swimmer", "--out", str(tmp_path), "--name", "swimmer"]
-    trained = subprocess.run([sys.executable, "-m", "cnap_jax.train", *args], env=env, capture_output=True, text=True, timeout=900)
+    trained = subprocess.run([sys.executable, "-m", "cnap_jax.train", *args], capture_output=True, text=True, timeout=900)
     assert trained.returncode == 0, trained.stderr
     strip = tmp_path / "swimmer.png"
     result = subprocess.run(
         [sys.executable, "-m", "cnap_jax.evaluate", str(tmp_path / "swimmer"), "--episodes", "2", "--frames", str(strip)],
-        env=env, capture_output=True, text=True, timeout=600,
+        capture_output=True, text=True, timeout=600,
     )
     if result.returncode == 3 and "MuJoCo cannot render here" in result.stderr:
         pytest.skip(result.stderr.strip())

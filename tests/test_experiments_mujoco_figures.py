@@ -12,7 +12,7 @@ from tiny_runs import write_run
 FOUR_SAMPLERS = ("manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling")
 
 
-def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path, load_experiment):
+def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path, load_experiment, few_bootstrap_replications):
     script = load_experiment("mujoco_figures")
     runs = tmp_path / "runs"
     summary = lambda mean: {mode: {"mean": mean, "std": 1.0} for mode in ("greedy", "sampled")}  # noqa: E731

@@ -2,7 +2,6 @@
 
 import csv
 import dataclasses
-import functools
 import json
 import subprocess
 import sys
@@ -14,10 +13,8 @@ import numpy as np
 import pytest
 import tensorboardX
 
-from cnap_jax import stats
 from cnap_jax.config import preset
 from cnap_jax.training.checkpoints import config_to_json
-from tiny_runs import xla_cache_env
 
 EXPERIMENTS = Path(__file__).parents[1] / "experiments"
 BATCH = 2048
@@ -109,11 +106,8 @@ def test_timeline_takes_compilation_out_of_each_process(tmp_path, load_experimen
     np.testing.assert_allclose(compile_seconds, [8.0, 3.0], atol=0.05)
 
 
-def test_report_compares_at_equal_steps_and_equal_wall_clock(tmp_path, monkeypatch, load_experiment):
+def test_report_compares_at_equal_steps_and_equal_wall_clock(tmp_path, load_experiment, few_bootstrap_replications):
     script = load_experiment("parallel_regime")
-    for name in ("mean", "iqm", "probability_of_improvement"):
-        # rliable's probability of improvement takes seconds per interval at the default replications.
-        monkeypatch.setattr(stats, name, functools.partial(getattr(stats, name), reps=200))
     runs = tmp_path / "runs"
     fabricate_run(runs, "humanoid", "ppo", 0.0)
     fabricate_run(runs, "humanoid", "manual_gaussian", 100.0)
@@ -146,7 +140,7 @@ def test_tiny_train_of_ours_and_brax_then_report(tmp_path):
     common = ["--envs", "humanoid", "--seeds", "2", "--total-steps", "1280", "--num-envs", "4", "--eval-episodes", "2",
               "--runs-dir", str(tmp_path / "runs")]
     script = EXPERIMENTS / "parallel_regime.py"
-    subprocess.run([sys.executable, str(script), "train", "--agents", "ppo", "brax", *common], check=True, env=xla_cache_env(tmp_path / "cache"))
+    subprocess.run([sys.executable, str(script), "train", "--agents", "ppo", "brax", *common], check=True)
     subprocess.run([sys.executable, str(script), "report", "--agents", "ppo", "brax", *common, "--results-dir", str(tmp_path / "results")], check=True)
     text = (tmp_path / "results" / "parallel_regime.md").read_text()
     assert "| humanoid | PPO (ours) | 2 | 1,280 |" in text and "| humanoid | Brax PPO | 2 | 1,280 |" in text

@@ -10,7 +10,7 @@ import pytest
 
 from cnap_jax.cli import main
 from cnap_jax.training.stopping import TIME_LIMIT_EXIT_CODE
-from tiny_runs import NUM_UPDATES, TINY_ARGS, assert_trees_equal, final_state, saved_steps, xla_cache_env
+from tiny_runs import NUM_UPDATES, TINY_ARGS, assert_trees_equal, final_state, saved_steps
 
 
 @pytest.mark.parametrize(
@@ -22,14 +22,13 @@ from tiny_runs import NUM_UPDATES, TINY_ARGS, assert_trees_equal, final_state, s
     ],
     ids=["SIGKILL", "SIGTERM", "SIGINT"],
 )
-def test_a_signal_then_resume_equals_uninterrupted_run(tmp_path, tmp_path_factory, reference_run, signal_number, exit_code):
+def test_a_signal_then_resume_equals_uninterrupted_run(tmp_path, reference_run, signal_number, exit_code):
     reference = reference_run.run_dir
     run_dir = tmp_path / "run"
-    env = xla_cache_env(tmp_path_factory.getbasetemp() / "xla_cache")
     log = (tmp_path / "killed.log").open("w")
     process = subprocess.Popen(
         [sys.executable, "-m", "cnap_jax.train", *TINY_ARGS, "--out", str(tmp_path), "--name", "run"],
-        env=env, stdout=log, stderr=subprocess.STDOUT,
+        stdout=log, stderr=subprocess.STDOUT,
     )
     deadline = time.monotonic() + 300
     # Signal as soon as a checkpoint after some training exists (update 0 is saved before any).
@@ -51,7 +50,7 @@ def test_a_signal_then_resume_equals_uninterrupted_run(tmp_path, tmp_path_factor
 
     resumed = subprocess.run(
         [sys.executable, "-m", "cnap_jax.train", "--resume", str(run_dir)],
-        env=env, capture_output=True, text=True, timeout=300,
+        capture_output=True, text=True, timeout=300,
     )
     assert resumed.returncode == 0, resumed.stderr
     assert f"resuming {run_dir} from checkpoint {stopped_at} " in resumed.stdout

@@ -3,7 +3,6 @@
 import csv
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -69,20 +68,6 @@ def assert_trees_equal(expected, actual) -> None:
         a, b = np.asarray(a), np.asarray(b)
         assert a.dtype == b.dtype and a.shape == b.shape, jax.tree_util.keystr(path)
         assert np.array_equal(a, b, equal_nan=True), f"{jax.tree_util.keystr(path)} differs"
-
-
-def xla_cache_env(cache_dir: Path) -> dict[str, str]:
-    """The environment of a subprocess that shares compiled programs with the others of a test.
-
-    The programs are the same, so the cache changes no result; it saves recompiling them in
-    every process (most of a tiny run's time on CPU).
-    """
-    return {
-        **os.environ,
-        "JAX_COMPILATION_CACHE_DIR": str(cache_dir),
-        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
-    }
 
 
 def write_run(run_dir: Path, config: TrainConfig, evaluation: dict, updates: int = 2) -> None:
