@@ -1,9 +1,59 @@
-"""Checks shared by the env tests: a tiny jitted env, and its bookkeeping against a numpy tally."""
+"""Checks shared by the env tests: each env's sizes and state types, a tiny jitted env and its bookkeeping against a numpy tally."""
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from cnap_jax import envs
+
+# name: (observation size, action dimension)
+EXPECTED_SIZES = {
+    "mountaincar": (2, 1),
+    "swimmer": (8, 2),
+    "halfcheetah": (17, 6),
+    "humanoid": (244, 17),
+    "humanoidstandup": (244, 17),
+    "ant": (27, 8),
+    "hopper": (11, 3),
+    "walker2d": (17, 6),
+}
+
+
+def _leaf_types(tree):
+    """Tree structure and (shape, dtype, weak_type) of every leaf: what jit's cache is keyed on."""
+    return jax.tree.structure(tree), [(x.shape, x.dtype, x.weak_type) for x in jax.tree.leaves(tree)]
+
+
+def check_sizes_and_types(env, state, next_state) -> None:
+    """The env's sizes and action box, and the shapes and dtypes of a state `[B, ...]` and the next
+    (arrays or their shapes); the same types before and after a step, so that jit compiles step once."""
+    num_envs = env.num_envs
+    observation_size, action_dim = EXPECTED_SIZES[env.name]
+    assert env.observation_size == observation_size
+    assert env.action_spec.dim == action_dim
+    assert env.action_spec.low.dtype == env.action_spec.high.dtype == np.float32
+    assert np.all(env.action_spec.low < env.action_spec.high)
+    hash(env)  # usable as a static argument
+    for field, (shape, dtype) in {
+        "obs": ((num_envs, observation_size), jnp.float32),
+        "final_obs": ((num_envs, observation_size), jnp.float32),
+        "reward": ((num_envs,), jnp.float32),
+        "terminated": ((num_envs,), jnp.bool_),
+        "truncated": ((num_envs,), jnp.bool_),
+        "episode_step": ((num_envs,), jnp.int32),
+        "episode_return": ((num_envs,), jnp.float32),
+        "completed_return": ((num_envs,), jnp.float32),
+        "completed_length": ((num_envs,), jnp.int32),
+        "key": ((num_envs, 2), jnp.uint32),
+    }.items():
+        leaf = getattr(next_state, field)
+        assert (leaf.shape, leaf.dtype) == (shape, dtype), field
+    for leaf in jax.tree.leaves(next_state.inner):
+        assert leaf.shape[0] == num_envs
+        assert leaf.dtype != jnp.float64
+    # Same structure, shapes, dtypes and weak types before and after a step: jit compiles
+    # step once and feeds its output back in without compiling again.
+    assert _leaf_types(next_state) == _leaf_types(state)
 
 
 def tiny_jitted_env(name: str):

@@ -1,10 +1,14 @@
 """Presets, validation (one sentence naming the field) and the config's own list of envs."""
 
 import dataclasses
+import json
 
+import numpy as np
 import pytest
 
 from cnap_jax.config import ENVS, PRESETS, ConfigError, preset, validate
+from cnap_jax.runs.run_folder import train_keys
+from cnap_jax.training.checkpoints import config_from_json, config_to_json
 from tiny_runs import cnap_config
 
 
@@ -103,3 +107,12 @@ def test_planning_ablations_need_the_cnap_agent():
         validate(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="ppo")))
     with pytest.raises(ConfigError, match="agent.planning"):
         validate(cnap_config(planning="off"))
+
+
+def test_sampler_lanes_split_the_seeds_keep_their_keys_and_survive_config_json():
+    config = dataclasses.replace(cnap_config(lane_samplers=("manual_gaussian", "learned_sampling")), num_seeds=2)
+    assert {name: list(seeds) for name, seeds in config.seeds_by_sampler().items()} == {"manual_gaussian": [0], "learned_sampling": [1]}
+    assert config_from_json(json.loads(json.dumps(config_to_json(config)))) == config  # Tuples survive config.json.
+    # Every lane has the keys of a one-sampler run of its seeds.
+    one_sampler = dataclasses.replace(config, agent=dataclasses.replace(config.agent, lane_samplers=()), num_seeds=1)
+    np.testing.assert_array_equal(train_keys(config), np.tile(train_keys(one_sampler), (2, 1)))

@@ -2,7 +2,6 @@
 
 import dataclasses
 import functools
-import json
 
 import jax
 import jax.numpy as jnp
@@ -10,8 +9,6 @@ import numpy as np
 import pytest
 
 from cnap_jax.config import MUJOCO_ENVS, SAMPLERS, ConfigError, preset
-from cnap_jax.runs.run_folder import train_keys
-from cnap_jax.training.checkpoints import config_from_json, config_to_json
 from cnap_jax.training.loop import bootstrap_values, make_batch, make_train, rollout_step, train_iteration
 from tiny_runs import cnap_config, tiny_config, train_two_seeds
 
@@ -42,6 +39,7 @@ def test_short_train_mountaincar(tiny_mountaincar_run):
     check_short_train(*tiny_mountaincar_run)
 
 
+@pytest.mark.slow  # A learning run on MJX: minutes of compiling on a 2-core CPU. test_mujoco_envs.py steps swimmer by default.
 def test_short_train_swimmer():
     check_short_train(*train_two_seeds(tiny_config("swimmer")))
 
@@ -129,6 +127,7 @@ def test_unknown_env_fails_before_compiling():
         make_train(dataclasses.replace(tiny_config(), env="cartpole"))
 
 
+@pytest.mark.slow  # A learning run: the paper's 100 MountainCar episodes for two seeds.
 def test_baseline_learns_to_save_action_cost_on_mountaincar():
     """The paper's budget is enough to learn MountainCar's local optimum: random bins cost
     about -40 per episode, a policy that learned to push softly costs a few points."""
@@ -162,11 +161,10 @@ def test_ppo_ratio_is_one_at_first_minibatch_and_executor_is_frozen():
         assert np.isfinite(metrics[name]), name
 
 
-# Two samplers in the default suite, every sampler with -m slow (each train compiles ~15 s).
-@pytest.mark.parametrize(
-    "sampler",
-    [s if s in ("expand_all", "learned_sampling") else pytest.param(s, marks=pytest.mark.slow) for s in SAMPLERS],
-)
+# Each train compiles ~15 s. By default, test_reference_params.py trains expand-all CNAP,
+# test_cnap.py planning-none CNAP, and the test above runs an update of learned sampling.
+@pytest.mark.slow
+@pytest.mark.parametrize("sampler", SAMPLERS)
 def test_short_cnap_train_per_sampler(sampler):
     trainer = make_train(cnap_config(sampler))
     state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))
@@ -176,14 +174,10 @@ def test_short_cnap_train_per_sampler(sampler):
         assert np.isfinite(leaf).all()
 
 
+@pytest.mark.slow  # Three CNAP trains; the lanes' seeds, keys and config.json are test_config.py's, by default.
 def test_sampler_lanes_train_each_seed_as_its_sampler_alone():
     samplers_in_lanes = ("manual_gaussian", "learned_sampling")
     config = dataclasses.replace(cnap_config(lane_samplers=samplers_in_lanes), num_seeds=2)
-    assert {name: list(seeds) for name, seeds in config.seeds_by_sampler().items()} == {"manual_gaussian": [0], "learned_sampling": [1]}
-    assert config_from_json(json.loads(json.dumps(config_to_json(config)))) == config  # Tuples survive config.json.
-    # Every lane has the keys of a one-sampler run of its seeds.
-    one_sampler = dataclasses.replace(config, agent=dataclasses.replace(config.agent, lane_samplers=()), num_seeds=1)
-    np.testing.assert_array_equal(train_keys(config), np.tile(train_keys(one_sampler), (2, 1)))
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     lanes = make_train(config)
     initial = jax.jit(lanes.init_seeds)(keys)

@@ -14,7 +14,7 @@ import pytest
 
 import cnap_jax
 from cnap_jax import envs
-from env_checks import run_and_check_bookkeeping, tiny_jitted_env
+from env_checks import check_sizes_and_types, run_and_check_bookkeeping, tiny_jitted_env
 
 BRAX_ENVS = ("halfcheetah", "humanoid", "humanoidstandup", "ant", "hopper", "walker2d")
 
@@ -35,6 +35,13 @@ def swimmer():
 
 def test_swimmer_jitted_bookkeeping(swimmer):
     run_and_check_bookkeeping(*swimmer)
+
+
+def test_swimmer_sizes_types_and_default_limit(swimmer):
+    env, reset, step = swimmer
+    state = reset(jax.random.PRNGKey(0))
+    check_sizes_and_types(env, state, step(state, np.zeros((env.num_envs, env.action_spec.dim), np.float32)))
+    assert envs.swimmer_core().default_episode_length == 1000
 
 
 @pytest.mark.slow

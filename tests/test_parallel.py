@@ -11,13 +11,17 @@ import pytest
 SCRIPT = Path(__file__).parent / "scripts" / "parallel_devices.py"
 
 
-@pytest.fixture(scope="module")
-def results():
+def run_script(*args: str) -> dict:
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     completed = subprocess.run(
-        [sys.executable, str(SCRIPT)], env=env, capture_output=True, text=True, timeout=600, check=True
+        [sys.executable, str(SCRIPT), *args], env=env, capture_output=True, text=True, timeout=600, check=True
     )
     return json.loads(completed.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def results():
+    return run_script()
 
 
 def test_four_virtual_devices(results):
@@ -31,7 +35,10 @@ def test_data_parallel_equals_one_device(results):
     assert results["seeds_differ"] > 1e-3  # The comparison is not between identical seeds.
 
 
-def test_cli_on_four_devices_equals_one_device(results):
+@pytest.mark.slow  # One more process, compiling the CLI's programs on 4 devices; the tests above check parallel_functions.
+def test_cli_on_four_devices_equals_one_device():
+    results = run_script("--cli")
+    assert results["devices"] == 4 and results["seeds_differ"] > 1e-3
     assert results["cli_4_vs_1"] < 1e-5
 
 
