@@ -1,10 +1,17 @@
+"""Presets, validation (one sentence naming the field) and the config's own list of envs."""
+
 import dataclasses
+import json
 
 import jax
+import numpy as np
 import pytest
 
 from cnap_jax.agents.factory import make_agent
 from cnap_jax.config import ENVS, PRESETS, ConfigError, preset, validate
+from cnap_jax.runs.run_folder import train_keys
+from cnap_jax.training.checkpoints import config_from_json, config_to_json
+from tiny_runs import cnap_config
 
 
 @pytest.mark.parametrize("env", ENVS)
@@ -90,3 +97,35 @@ def test_reduced_tree_precision_on_the_cpu_says_it_needs_a_gpu():
         pytest.skip("the check is for CPUs")
     with pytest.raises(ConfigError, match="needs a GPU"):
         make_agent(config, action_dim=1)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        (dict(lane_samplers=("manual_gaussian", "expand_all")), "other than expand_all"),
+        (dict(lane_samplers=("manual_gaussian",)), "at least two"),
+        (dict(kind="ppo", lane_samplers=("manual_gaussian", "uniform")), "cnap agent"),
+        (dict(lane_samplers=("manual_gaussian", "uniform", "reuse_policy")), "multiple of the 3"),
+        (dict(lane_samplers=("uniform", "uniform")), "must not repeat"),
+    ],
+)
+def test_bad_sampler_lanes_are_refused(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        validate(dataclasses.replace(cnap_config(**changes), num_seeds=2))
+
+
+def test_planning_ablations_need_the_cnap_agent():
+    config = cnap_config(planning="zeroed")
+    with pytest.raises(ConfigError, match="agent.planning"):
+        validate(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="ppo")))
+    with pytest.raises(ConfigError, match="agent.planning"):
+        validate(cnap_config(planning="off"))
+
+
+def test_sampler_lanes_split_the_seeds_keep_their_keys_and_survive_config_json():
+    config = dataclasses.replace(cnap_config(lane_samplers=("manual_gaussian", "learned_sampling")), num_seeds=2)
+    assert {name: list(seeds) for name, seeds in config.seeds_by_sampler().items()} == {"manual_gaussian": [0], "learned_sampling": [1]}
+    assert config_from_json(json.loads(json.dumps(config_to_json(config)))) == config  # Tuples survive config.json.
+    # Every lane has the keys of a one-sampler run of its seeds.
+    one_sampler = dataclasses.replace(config, agent=dataclasses.replace(config.agent, lane_samplers=()), num_seeds=1)
+    np.testing.assert_array_equal(train_keys(config), np.tile(train_keys(one_sampler), (2, 1)))

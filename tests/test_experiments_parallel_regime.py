@@ -2,8 +2,6 @@
 
 import csv
 import dataclasses
-import functools
-import importlib.util
 import json
 import subprocess
 import sys
@@ -15,27 +13,14 @@ import numpy as np
 import pytest
 import tensorboardX
 
-from cnap_jax import stats
 from cnap_jax.config import preset
 from cnap_jax.training.checkpoints import config_to_json
-from tiny_runs import xla_cache_env
 
 EXPERIMENTS = Path(__file__).parents[1] / "experiments"
 BATCH = 2048
 UPDATES = 40
 CHECKPOINT_EVERY = 4
 """With 40 updates, chunks of 2 updates (`cnap_jax.training.chunked.chunk_size`)."""
-
-
-def load_script():
-    """The script as a module (its `import script_path` needs the folder on sys.path, which it takes out again)."""
-    sys.path.insert(0, str(EXPERIMENTS))
-    spec = importlib.util.spec_from_file_location("experiments_parallel_regime", EXPERIMENTS / "parallel_regime.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # Its dataclasses look their module up there.
-    spec.loader.exec_module(module)
-    return module
-
 
 def log_process(run_dir: Path, updates: range, compile_seconds: float, suffix: str) -> None:
     """The events of one training process: its first chunk ends `compile_seconds` + 2 s after it starts, then 1 s per update."""
@@ -85,8 +70,8 @@ def row(section: str, start: str) -> str:
     return next(line for line in section.splitlines() if line.startswith(start))
 
 
-def test_units_are_queued_in_order_and_resume_only_with_a_checkpoint(tmp_path):
-    script = load_script()
+def test_units_are_queued_in_order_and_resume_only_with_a_checkpoint(tmp_path, load_experiment):
+    script = load_experiment("parallel_regime")
     args = script.Args(command="train", envs=("humanoid", "ant"), runs_dir=tmp_path)
     names = [script.unit_name(*unit) for unit in script.units(args)]
     assert names[:6] == ["humanoid-ppo", "humanoid-manual_gaussian", "humanoid-brax-seed0", "humanoid-brax-seed1",
@@ -107,16 +92,12 @@ def test_units_are_queued_in_order_and_resume_only_with_a_checkpoint(tmp_path):
 
 def test_train_does_not_import_rliable(tmp_path):
     """The GPU machine has no rliable: only `report` may import cnap_jax.stats."""
-    check = (f"import importlib.util, sys; sys.path.insert(0, {str(EXPERIMENTS)!r}); "
-             f"spec = importlib.util.spec_from_file_location('script', {str(EXPERIMENTS / 'parallel_regime.py')!r}); "
-             "script = importlib.util.module_from_spec(spec); sys.modules['script'] = script; spec.loader.exec_module(script); "
-             f"script.train(script.Args(command='train', agents=(), runs_dir=script.Path({str(tmp_path)!r}))); "
-             "assert 'rliable' not in sys.modules, 'rliable imported'")
-    subprocess.run([sys.executable, "-c", check], check=True, cwd=EXPERIMENTS.parent)
+    script = Path(__file__).parent / "scripts" / "train_without_rliable.py"
+    subprocess.run([sys.executable, str(script), str(tmp_path)], check=True, cwd=EXPERIMENTS.parent)
 
 
-def test_timeline_takes_compilation_out_of_each_process(tmp_path):
-    script = load_script()
+def test_timeline_takes_compilation_out_of_each_process(tmp_path, load_experiment):
+    script = load_experiment("parallel_regime")
     run_dir = fabricate_run(tmp_path, "humanoid", "ppo", 0.0)
     seconds, compile_seconds = script.training_timeline(run_dir, UPDATES, BATCH, CHECKPOINT_EVERY)
     # One second per update at the end of each chunk of 2, the second process's updates 21-24 counted once.
@@ -125,11 +106,8 @@ def test_timeline_takes_compilation_out_of_each_process(tmp_path):
     np.testing.assert_allclose(compile_seconds, [8.0, 3.0], atol=0.05)
 
 
-def test_report_compares_at_equal_steps_and_equal_wall_clock(tmp_path, monkeypatch):
-    script = load_script()
-    for name in ("mean", "iqm", "probability_of_improvement"):
-        # rliable's probability of improvement takes seconds per interval at the default replications.
-        monkeypatch.setattr(stats, name, functools.partial(getattr(stats, name), reps=200))
+def test_report_compares_at_equal_steps_and_equal_wall_clock(tmp_path, load_experiment, few_bootstrap_replications):
+    script = load_experiment("parallel_regime")
     runs = tmp_path / "runs"
     fabricate_run(runs, "humanoid", "ppo", 0.0)
     fabricate_run(runs, "humanoid", "manual_gaussian", 100.0)
@@ -162,7 +140,7 @@ def test_tiny_train_of_ours_and_brax_then_report(tmp_path):
     common = ["--envs", "humanoid", "--seeds", "2", "--total-steps", "1280", "--num-envs", "4", "--eval-episodes", "2",
               "--runs-dir", str(tmp_path / "runs")]
     script = EXPERIMENTS / "parallel_regime.py"
-    subprocess.run([sys.executable, str(script), "train", "--agents", "ppo", "brax", *common], check=True, env=xla_cache_env(tmp_path / "cache"))
+    subprocess.run([sys.executable, str(script), "train", "--agents", "ppo", "brax", *common], check=True)
     subprocess.run([sys.executable, str(script), "report", "--agents", "ppo", "brax", *common, "--results-dir", str(tmp_path / "results")], check=True)
     text = (tmp_path / "results" / "parallel_regime.md").read_text()
     assert "| humanoid | PPO (ours) | 2 | 1,280 |" in text and "| humanoid | Brax PPO | 2 | 1,280 |" in text

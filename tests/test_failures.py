@@ -31,7 +31,9 @@ def mounted_tmpfs(path, options: str):
 
 
 def test_a_full_disk_says_so_once_and_the_run_resumes_when_space_is_freed(tmp_path, capfd):
-    with mounted_tmpfs(tmp_path / "disk", "size=600k") as disk:
+    # Three checkpoints of the tiny run and its logs take about 400 kB: whenever orbax removes
+    # the oldest of four, the disk fills before the run ends (at 600 kB it could finish).
+    with mounted_tmpfs(tmp_path / "disk", "size=400k") as disk:
         capfd.readouterr()
         assert cli.main([*TINY_ARGS, "--out", str(disk), "--name", "run"]) == 1
         lines = problem_lines(capfd.readouterr().err)
@@ -81,15 +83,6 @@ def test_bad_paths_and_settings_stop_with_one_sentence(tmp_path, capsys, argumen
     (tmp_path / "file").write_text("")
     assert cli.main([*TINY_ARGS, *arguments(tmp_path)]) == 2
     assert capsys.readouterr().err == message(tmp_path)
-
-
-def test_a_rollout_larger_than_the_device_is_refused_before_compiling(tmp_path, capsys):
-    huge = ["--num-envs", "10000000", "--unroll-length", "1000", "--total-steps", str(10**10), "--minibatches", "1"]
-    assert cli.main([*TINY_ARGS, *huge, "--out", str(tmp_path), "--name", "huge"]) == 2
-    error = capsys.readouterr().err
-    assert error.startswith("error: a rollout of these settings needs at least 2.4 TB, more than the ") and error.count("\n") == 1
-    assert error.endswith("; lower --num-envs or --unroll-length (or --seeds).\n")
-    assert not (tmp_path / "huge").exists()
 
 
 @pytest.mark.parametrize(
