@@ -23,10 +23,10 @@ from pathlib import Path
 import jax
 import tyro
 
+from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.graphs import BINARY_NUM_ACTIONS, GRAPH_TYPES
 from cnap_jax.gnn_executor.imitation import evaluate, sample_graphs, summarize
 from cnap_jax.gnn_executor.processor import restore_executor
-from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 
 SIZES = ((20, 5), (50, 10), (100, 20))
 

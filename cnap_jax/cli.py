@@ -32,8 +32,8 @@ import tyro
 
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset, validate
+from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
-from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_folder import abstract_train_state, trainer_for
 from cnap_jax.runs.run_lock import RunLocked

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
+from cnap_jax.executors import SHIPPED_EXECUTORS
 
 if TYPE_CHECKING:
     from cnap_jax.agents.samplers import SamplerSpec
@@ -107,7 +107,7 @@ class AgentConfig:
     embedding_size: int = 64
     """k, size of the state embedding."""
     executor: str = "erdos_renyi"
-    """CNAP: pre-trained executor, one of `gnn_executor.shipped.SHIPPED_EXECUTORS` ('erdos_renyi' is CNAP-R, 'binary' CNAP-B), or the directory of one."""
+    """CNAP: pre-trained executor, one of `cnap_jax.executors.SHIPPED_EXECUTORS` ('erdos_renyi' is CNAP-R, 'binary' CNAP-B), or the directory of one."""
     sampler: str = "manual_gaussian"
     """CNAP: neighbour sampler, one of `agents.samplers.SAMPLERS`."""
     lane_samplers: tuple[str, ...] = ()

@@ -17,9 +17,9 @@ from cnap_jax import cli
 from cnap_jax.agents.cnap import CNAPNetwork, TreeSpec
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import AgentConfig, ConfigError, TrainConfig, validate
+from cnap_jax.executors import SHIPPED_EXECUTORS, pretrain_command
 from cnap_jax.gnn_executor.imitation import GraphName, PretrainConfig
 from cnap_jax.gnn_executor.processor import MANIFEST_FILE, default_executor_root
-from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS, pretrain_command
 from cnap_jax.runs.curves import paper_label
 
 

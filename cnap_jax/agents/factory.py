@@ -10,8 +10,8 @@ from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, TreeSpec
 from cnap_jax.agents.networks import Agent, BaselineAgent
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import ConfigError, TrainConfig
+from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.processor import load_executor
-from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 
 
 def make_agent(config: TrainConfig, action_dim: int) -> Agent:

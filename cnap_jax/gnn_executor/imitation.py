@@ -38,9 +38,9 @@ import optax
 import tqdm
 
 from cnap_jax.config import ConfigError
+from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.graphs import MDPGraph, cartpole_tree_mdp, cartpole_tree_tables, generate_mdp
 from cnap_jax.gnn_executor.processor import Executor, init_executor
-from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.value_iteration import bellman_backup, greedy_policy, value_iteration
 
 # Float32 matrix products on accelerators too, whose default TF32 rounding (about

@@ -70,8 +70,8 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
+from cnap_jax.executors import SHIPPED_EXECUTORS, pretrain_command
 from cnap_jax.gnn_executor.graphs import MDPGraph, expected_successor, graph_from_dense
-from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS, pretrain_command
 
 MANIFEST_FILE = "manifest.json"
 CHECKPOINT_DIR = "checkpoint"

@@ -11,7 +11,7 @@ import numpy as np
 # headless process works alike.
 from matplotlib.figure import Figure
 
-from cnap_jax.gnn_executor.shipped import SHIPPED_EXECUTORS
+from cnap_jax.executors import SHIPPED_EXECUTORS
 
 
 def plot_learning_curves(

@@ -1,0 +1,71 @@
+"""`make_agent(config, action_dim)`: the agent that a training configuration names."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+
+from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, TreeSpec
+from cnap_jax.agents.networks import Agent, BaselineAgent
+from cnap_jax.agents.samplers import SAMPLERS
+from cnap_jax.config import ConfigError, TrainConfig
+from cnap_jax.executors import SHIPPED_EXECUTORS
+from cnap_jax.gnn_executor.processor import load_executor
+
+
+def make_agent(config: TrainConfig, action_dim: int) -> Agent:
+    """The agent named by `config.agent.kind`; CNAP loads its pre-trained executor here.
+
+    The baseline with CNAP's pre-trained encoder and TransE loss but no executor (the authors'
+    PPO baseline, `include_transe=True`) is the CNAP agent with `agent.planning` 'none': the
+    same pre-training and auxiliary loss, and heads on z alone.
+    """
+    agent = config.agent
+    if agent.kind == "ppo":
+        return BaselineAgent(
+            action_dim=action_dim,
+            num_bins=agent.num_bins,
+            hidden_size=agent.hidden_size,
+            embedding_size=agent.embedding_size,
+            policy_init=agent.policy_head_init,
+        )
+    width = agent.tree_width(action_dim)
+    if SAMPLERS[agent.samplers[0]].expands_every_action and width > agent.expand_all_limit:
+        raise ConfigError(
+            f"agent.sampler {agent.samplers[0]} would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
+            f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose a sampler or raise the limit."
+        )
+    if agent.tree_precision not in ("default", "F32_F32_F32") and jax.default_backend() == "cpu":
+        raise ConfigError(f"agent.tree_precision {agent.tree_precision} needs a GPU: the CPU computes matmuls in float32 only.")
+    if agent.executor in SHIPPED_EXECUTORS:
+        processor_params, manifest = load_executor(agent.executor)
+    else:
+        executor_dir = Path(agent.executor).absolute()
+        processor_params, manifest = load_executor(executor_dir.name, executor_dir.parent)
+    tree = TreeSpec(
+        action_dim=action_dim,
+        num_bins=agent.num_bins,
+        num_neighbours=width,
+        depth=agent.gnn_steps,
+        samplers=agent.samplers,
+        gumbel_temperature=agent.gumbel_temperature,
+        gamma=config.ppo.gamma,
+    )
+    network = CNAPNetwork(
+        tree=tree,
+        hidden_size=agent.hidden_size,
+        embedding_size=agent.embedding_size,
+        transition_hidden_size=agent.transition_hidden_size,
+        executor_hidden_size=manifest["hidden"],
+        policy_init=agent.policy_head_init,
+        planning=agent.planning,
+    )
+    return CNAPAgent(
+        network=network,
+        processor_params=processor_params,
+        transition_coef=agent.transition_coef,
+        transition_hinge=agent.transition_hinge,
+        transition_sigma=agent.transition_sigma,
+        tree_precision=None if agent.tree_precision == "default" else agent.tree_precision,
+    )

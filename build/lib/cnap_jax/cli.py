@@ -1,0 +1,346 @@
+"""`python -m cnap_jax.train`: train with a preset, checkpoint, evaluate, and write a run folder.
+
+A run folder holds `config.json`, `checkpoints/` (the last few train states, see
+`cnap_jax.training.checkpoints`), `metrics.csv` and `tensorboard/` (see `cnap_jax.training.metrics_log`),
+and at the end `eval.json`, `learning_curve.png` and `params/` (final parameters and
+observation statistics). `--resume RUN_DIR` continues a run from its newest good checkpoint.
+
+`eval.json` holds the `greedy` and `sampled` return summaries over all seeds (with
+`--lane-samplers` also `lanes`, the same per sampler), `train_seconds` (the training chunks
+of this process only) and `resumed_at_update` (the update this process started from; 0 for
+a new run), so a resumed run's `train_seconds` is not mistaken for the whole run's.
+`processes.jsonl` has a line per training process of the run (`resumed_at_update`,
+`device`, `jax`, `started`): a run resumed on other machines says so.
+
+While a process trains into a run folder it holds the folder's lock (`cnap_jax.runs.run_lock`);
+SIGTERM, SIGINT and `--time-limit` stop it with a checkpoint (`cnap_jax.training.stopping`); and an
+expected failure ends in one sentence instead of a traceback (`cnap_jax.failures`, `--debug`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import jax
+import tyro
+
+from cnap_jax.agents.samplers import SAMPLERS
+from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset, validate
+from cnap_jax.executors import SHIPPED_EXECUTORS
+from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
+from cnap_jax.runs.folder import RunFolder
+from cnap_jax.runs.run_folder import abstract_train_state, trainer_for
+from cnap_jax.runs.run_lock import RunLocked
+from cnap_jax.runs.training_run import train_run
+from cnap_jax.training.checkpoints import Checkpoint, CheckpointError, CheckpointSettings, restore_latest, set_aside
+from cnap_jax.training.chunked import NonFiniteError, chunk_size
+from cnap_jax.training.loop import Trainer
+from cnap_jax.training.memory_estimate import check_fits
+from cnap_jax.training.parallel import check_divisible, initialize_distributed, make_mesh
+from cnap_jax.training.stopping import RESUME_COMMAND, TrainingStopped
+
+DEFAULT_KEEP_CHECKPOINTS = 3
+PAPER_HUMANOID_CPU_NOTE = "humanoid's 1e6 steps: about 25 min on a shared 2-core CPU, 2 of them compiling, then the evaluation"
+"""What the README measured for `python -m cnap_jax.train --env humanoid` on the CPU."""
+EXECUTOR_HELP = (
+    "CNAP executor: " + ", ".join(f"{name} ({spec.summary})" for name, spec in SHIPPED_EXECUTORS.items())
+    + " or the folder of one; default: the preset's."
+)
+"""--executor's help, from the registry of shipped executors."""
+SAMPLER_HELP = "CNAP neighbour sampler: " + ", ".join(f"{name} ({spec.summary})" for name, spec in SAMPLERS.items()) + "."
+"""--sampler's help, from the registry of samplers."""
+
+
+CNAP_ONLY_FIELDS = (
+    "executor", "sampler", "lane_samplers", "num_neighbours", "gnn_steps", "transition_coef", "pretrain_episodes", "planning",
+    "tree_precision",
+)
+"""AgentConfig fields that only the cnap agent reads."""
+
+
+def check_agent_overrides(kind: str, overridden: list[str]) -> None:
+    """Raises ConfigError naming the overridden AgentConfig fields that agent `kind` ignores (CNAP's, for ppo)."""
+    ignored = [f"agent.{name}" for name in overridden if kind != "cnap" and name in CNAP_ONLY_FIELDS]
+    if ignored:
+        raise ConfigError(f"{', '.join(ignored)} only apply to the cnap agent; drop them or pass --agent cnap.")
+
+
+def total_steps_rounding(ppo: PPOConfig) -> str | None:
+    """How `total_steps` is rounded down to whole rollouts, for the run's header; None when it is a whole number of them."""
+    if ppo.total_steps % ppo.batch_size == 0:
+        return None
+    return (
+        f"total_steps {ppo.total_steps:,} rounded down to {ppo.num_updates * ppo.batch_size:,}: whole rollouts of "
+        f"{ppo.num_envs} envs x {ppo.unroll_length} steps"
+    )
+
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainArgs:
+    """Train a CNAP or PPO Baseline agent, evaluate it and save the run."""
+
+    env: str | None = None
+    """Environment: mountaincar, swimmer, halfcheetah, humanoid, humanoidstandup, ant, hopper, walker2d (required unless --resume)."""
+    agent: str = "ppo"
+    """Agent: ppo (the paper's PPO Baseline) or cnap."""
+    preset: str = "paper"
+    """Hyperparameters: paper (the paper's regime), fast (thousands of parallel envs, for a GPU) or authors (the authors' released code's settings where they are config fields)."""
+    seeds: int = 1
+    """Seeds trained at once under jax.vmap."""
+    seed: int = 0
+    """Base seed."""
+    total_steps: int | None = None
+    """Environment steps to train for; default: the preset's."""
+    num_envs: int | None = None
+    """Parallel environments; default: the preset's."""
+    unroll_length: int | None = None
+    """Steps each environment takes per rollout; default: the preset's."""
+    epochs: int | None = None
+    """PPO epochs per rollout; default: the preset's."""
+    minibatches: int | None = None
+    """Minibatches per epoch; must divide num_envs * unroll_length; default: the preset's."""
+    episode_length: int | None = None
+    """Time limit in steps; default: the environment's (999 for mountaincar, 1000 for MuJoCo)."""
+    bins: int | None = None
+    """Bins per action dimension; default: the preset's."""
+    executor: Annotated[str | None, tyro.conf.arg(help=EXECUTOR_HELP)] = None
+    """CNAP executor (its help is EXECUTOR_HELP)."""
+    sampler: Annotated[str | None, tyro.conf.arg(help=SAMPLER_HELP)] = None
+    """CNAP neighbour sampler (its help is SAMPLER_HELP)."""
+    lane_samplers: tuple[str, ...] | None = None
+    """CNAP: several samplers trained side by side in one program, --seeds split evenly among them in this order (replaces --sampler)."""
+    neighbours: int | None = None
+    """CNAP: K, actions expanded per tree node; default: the preset's."""
+    gnn_steps: int | None = None
+    """CNAP: d, tree depth and executor rounds (1-3); default: the preset's."""
+    transition_coef: float | None = None
+    """CNAP: weight of the transition model's TransE loss; default: the preset's."""
+    pretrain_episodes: int | None = None
+    """CNAP: random-action episodes the transition model is pre-trained on (0: none); default: the preset's."""
+    planning: str | None = None
+    """CNAP: what the heads read beside z: executor (CNAP), zeroed (zeros: the planning ablation) or none (no tree: PPO with CNAP's TransE encoder); default: executor."""
+    policy_head_init: str | None = None
+    """Policy-head init: orthogonal (gain 0.01) or pytorch (torch.nn.Linear's default, as the authors' code); default: the preset's."""
+    eval_episodes: int | None = None
+    """Evaluation episodes per seed; default: 100 (when resuming: the run's)."""
+    out: Path = Path("runs")
+    """Folder that receives the run folder."""
+    name: str | None = None
+    """Name of the run folder under --out; default: ENV-AGENT-YYYYmmdd-HHMMSS."""
+    resume: Path | None = None
+    """Continue the run in this folder from its newest good checkpoint. Alone, it keeps the run's settings; with --env, the settings given must match the run's."""
+    checkpoint_every: int | None = None
+    """Updates between checkpoints; default: about 20 per run (when resuming: the run's)."""
+    keep_checkpoints: int | None = None
+    """Most recent checkpoints kept; default: 3 (when resuming: the run's)."""
+    devices: int = 1
+    """Devices to train on (0: all of them, on every host of a multi-host run); the environments or seeds are split over them, see --parallel."""
+    parallel: str = "data"
+    """With several devices: data (environments sharded, gradients reduced) or seeds (seeds placed per device)."""
+    wandb: bool = False
+    """Also log to Weights & Biases (needs pip install wandb)."""
+    wandb_project: str = "cnap_jax"
+    """Weights & Biases project for --wandb."""
+    debug: bool = False
+    """Show the full traceback of a failure instead of its one-sentence description."""
+    time_limit: float | None = None
+    """Seconds this process may train for: before a chunk that would pass it, save a checkpoint and exit with 124 (continue with --resume)."""
+
+
+def config_from_args(args: TrainArgs) -> TrainConfig:
+    """The preset for `args.env`, with the command line's overrides applied."""
+    if args.env is None:
+        raise ConfigError("env is required: pass --env NAME (or --resume RUN_DIR to continue a run).")
+    if args.sampler is not None and args.lane_samplers is not None:
+        raise ConfigError("give --sampler or --lane-samplers, not both.")
+    config = preset(args.env, args.preset)
+    ppo_overrides = {
+        "total_steps": args.total_steps,
+        "num_envs": args.num_envs,
+        "unroll_length": args.unroll_length,
+        "num_epochs": args.epochs,
+        "num_minibatches": args.minibatches,
+    }
+    agent_overrides = {
+        "kind": args.agent,
+        "num_bins": args.bins,
+        "executor": args.executor,
+        "sampler": args.sampler,
+        "lane_samplers": args.lane_samplers,
+        "num_neighbours": args.neighbours,
+        "gnn_steps": args.gnn_steps,
+        "transition_coef": args.transition_coef,
+        "pretrain_episodes": args.pretrain_episodes,
+        "planning": args.planning,
+        "policy_head_init": args.policy_head_init,
+    }
+    given = lambda overrides: {k: v for k, v in overrides.items() if v is not None}  # noqa: E731
+    check_agent_overrides(args.agent, [name for name in given(agent_overrides) if name != "kind"])
+    config = dataclasses.replace(
+        config,
+        ppo=dataclasses.replace(config.ppo, **given(ppo_overrides)),
+        agent=dataclasses.replace(config.agent, **given(agent_overrides)),
+        episode_length=args.episode_length if args.episode_length is not None else config.episode_length,
+        seed=args.seed,
+        num_seeds=args.seeds,
+        eval_episodes=args.eval_episodes if args.eval_episodes is not None else config.eval_episodes,
+    )
+    validate(config)
+    return config
+
+
+def new_run_dir(args: TrainArgs) -> Path:
+    """The folder a new run of `args` trains into: `--out/--name`, by default `ENV-AGENT-TIMESTAMP`.
+
+    Raises:
+      ConfigError: the settings are invalid (checked first, so that no folder is made for them).
+    """
+    config = config_from_args(args)
+    name = args.name or f"{config.env}-{config.agent.kind}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return (args.out / name).absolute()
+
+
+def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Trainer, Path, CheckpointSettings]:
+    """The trainer, run folder (default: `new_run_dir(args)`) and checkpoint settings of a new run.
+
+    Raises:
+      CheckpointError: the run folder holds something already (its lock file aside).
+    """
+    config = config_from_args(args)
+    trainer = trainer_for(config)
+    run_dir = run_dir or new_run_dir(args)
+    folder = RunFolder(run_dir)
+    if folder.checkpoints_path.exists():
+        raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
+    if folder.holds_files():
+        raise CheckpointError(f"{run_dir} exists and is not empty; choose another --name or --out.")
+    settings = CheckpointSettings(
+        every=args.checkpoint_every or chunk_size(config.ppo.num_updates),
+        keep=args.keep_checkpoints or DEFAULT_KEEP_CHECKPOINTS,
+    )
+    return trainer, run_dir, settings
+
+
+def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, Checkpoint]:
+    requested = config_from_args(args) if args.env is not None else None
+    run_dir = args.resume.absolute()
+    checkpoint = restore_latest(run_dir, abstract_train_state, requested)
+    if checkpoint.rejected:
+        moved = set_aside(run_dir, [step for step, _ in checkpoint.rejected])
+        for (step, reason), path in zip(checkpoint.rejected, moved):
+            print(f"warning: checkpoint {step} is unusable ({reason}); moved to {path}.", file=sys.stderr)
+    config = checkpoint.config
+    if args.eval_episodes is not None:
+        config = dataclasses.replace(config, eval_episodes=args.eval_episodes)
+    settings = CheckpointSettings(
+        every=args.checkpoint_every or checkpoint.settings.every,
+        keep=args.keep_checkpoints or checkpoint.settings.keep,
+    )
+    return trainer_for(config), run_dir, settings, checkpoint
+
+
+def _print_header(trainer: Trainer, args: TrainArgs) -> None:
+    config = trainer.config
+    ppo = config.ppo
+    num_devices = args.devices or jax.device_count()
+    print(
+        f"{config.env}: agent {config.agent.kind}, {config.num_seeds} seed(s), {ppo.num_updates} updates of "
+        f"{ppo.num_envs} envs x {ppo.unroll_length} steps ({ppo.num_updates * ppo.batch_size:,} steps), "
+        f"{config.agent.num_bins} bins, {num_devices} {jax.devices()[0].platform} device(s)"
+        + (f", {args.parallel} parallel" if num_devices > 1 else "")
+        + (f" ({rounding})" if (rounding := total_steps_rounding(ppo)) else "")
+    )
+    if config.env in MUJOCO_ENVS and ppo.num_envs == 1 and jax.default_backend() == "cpu":
+        print(
+            f"note: {config.env} with one environment at a time (the paper's preset) is a long run on a CPU "
+            f"({PAPER_HUMANOID_CPU_NOTE}); on a GPU, --preset fast trains {preset(config.env, 'fast').ppo.num_envs} environments at once."
+        )
+
+
+def _train_locked(args: TrainArgs, run_dir: Path) -> int:
+    """Prepares, trains and evaluates the run in `run_dir`, whose lock this process holds; returns the exit code.
+
+    A new run that fails before it has checkpointed any training (an out-of-memory compilation,
+    say) is removed, so that its name can be used again with other settings.
+    """
+    resume = None
+    if args.resume is not None:
+        trainer, run_dir, settings, resume = prepare_resume(args)
+        folder = RunFolder(run_dir)
+        if resume.step == trainer.config.ppo.num_updates and folder.is_evaluated():
+            print(
+                f"{run_dir} has finished all {resume.step} updates and its {folder.eval_path.name} is left as it is; evaluate it "
+                f"again with: python -m cnap_jax.evaluate {run_dir} --episodes {trainer.config.eval_episodes}"
+            )
+            return 0
+    else:
+        trainer, run_dir, settings = prepare_new_run(args, run_dir)
+    check_divisible(trainer, make_mesh(args.devices), args.parallel)
+    check_fits(trainer, args.devices or jax.device_count())
+    _print_header(trainer, args)
+    if resume is not None:
+        print(f"resuming {run_dir} from checkpoint {resume.step} of {trainer.config.ppo.num_updates} updates")
+    try:
+        train_run(
+            trainer, run_dir, settings, resume, args.wandb_project if args.wandb else None, args.devices, args.parallel,
+            args.time_limit,
+        )
+    except NonFiniteError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 3
+    except TrainingStopped as stopped:
+        print(stopped, file=sys.stderr)
+        return stopped.exit_code
+    except BaseException:
+        folder = RunFolder(run_dir)
+        if resume is None and not folder.has_checkpoint(after=0):
+            folder.remove()
+        raise
+    return 0
+
+
+def check_arguments(args: TrainArgs) -> Path:
+    """Checks what needs neither a trainer nor a compilation; returns the run folder to lock.
+
+    Raises:
+      ConfigError: a flag is invalid, or --out cannot hold a run folder.
+      CheckpointError: --resume names no folder.
+    """
+    for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{flag} must be positive; got {value}.")
+    if args.resume is not None:
+        if not args.resume.is_dir():
+            raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
+        return args.resume.absolute()
+    check_writable_folder(args.out)
+    return new_run_dir(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.cli(TrainArgs, args=argv, prog="python -m cnap_jax.train")
+    initialize_distributed()
+    run_dir = args.resume
+    with quiet_library_noise(args.debug):
+        try:
+            run_dir = check_arguments(args)
+            # The processes of a multi-host run share the folder: the first holds it for all.
+            with RunFolder(run_dir).lock() if jax.process_index() == 0 else contextlib.nullcontext():
+                return _train_locked(args, run_dir)
+        except (ConfigError, CheckpointError, RunLocked) as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            kept = run_dir is not None and RunFolder(run_dir).has_checkpoint()
+            print("interrupted; " + (f"continue from the newest checkpoint with: {RESUME_COMMAND} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
+            return 128 + signal.SIGINT
+        except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
+            hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {RESUME_COMMAND} {run_dir}"
+            return report(error, args.debug, hint if run_dir is not None and RunFolder(run_dir).has_checkpoint() else "")

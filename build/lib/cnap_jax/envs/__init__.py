@@ -1,0 +1,102 @@
+"""One registry of batched, auto-resetting, episode-limited JAX environments.
+
+Each environment is written once as an unbatched functional core, `EnvCore` (`core.py`), with
+`reset(key) -> (inner, obs)` and `step(inner, action) -> (inner, obs, reward, terminated)`
+and no notion of time. `VectorEnv` (`vector_env.py`) is the one generic wrapper around a
+core: it vmaps it over `num_envs` copies, applies the time limit, keeps truncation apart from
+termination, tracks episode returns and lengths, and restarts every finished env from a random
+initial state drawn in advance (`refresh_resets` draws new ones; the trainer does so once per
+rollout). All of it is pure and jittable, so whole rollouts run inside `jax.lax.scan` on the
+accelerator.
+
+Environments (`ENV_NAMES`):
+  mountaincar: gymnasium's MountainCarContinuous-v0, in plain JAX (`mountaincar.py`).
+  swimmer: gymnasium's Swimmer-v5 on MuJoCo MJX (brax's swimmer refuses the mjx backend).
+  halfcheetah, humanoid, humanoidstandup, ant, hopper, walker2d: brax's envs, mjx backend.
+  (The MuJoCo ones are in `mujoco_envs.py`.) `register_env` replaces the builder of one of
+  them for the rest of the process, e.g. with other MJX solver settings.
+
+Typical use:
+  env = make_env("hopper", num_envs=2048)
+  state = jax.jit(env.reset)(jax.random.key(0))
+  state = jax.jit(env.step)(state, actions)  # actions: [2048, env.action_spec.dim]
+  state = jax.jit(env.refresh_resets)(state)  # now and then: new initial states for auto-resets
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+
+from cnap_jax.envs.core import Box, EnvCore
+from cnap_jax.envs.mountaincar import mountaincar_core
+from cnap_jax.envs.mujoco_envs import FAST_HUMANOID_SOLVER, brax_core, swimmer_core
+from cnap_jax.envs.vector_env import EnvState, VectorEnv
+
+__all__ = [
+    "ENV_NAMES", "FAST_HUMANOID_SOLVER", "Box", "EnvCore", "EnvState", "VectorEnv", "brax_core", "make_env",
+    "mountaincar_core", "register_env", "swimmer_core",
+]
+
+# Builders run only in make_env: loading a model costs about a second, compiling it far more.
+_BUILDERS: dict[str, Callable[[], EnvCore]] = {
+    "mountaincar": mountaincar_core,
+    "swimmer": swimmer_core,
+    "halfcheetah": functools.partial(brax_core, "halfcheetah"),
+    "humanoid": functools.partial(brax_core, "humanoid"),
+    "humanoidstandup": functools.partial(brax_core, "humanoidstandup", FAST_HUMANOID_SOLVER),
+    "ant": functools.partial(brax_core, "ant"),
+    "hopper": functools.partial(brax_core, "hopper"),
+    "walker2d": functools.partial(brax_core, "walker2d"),
+}
+ENV_NAMES: tuple[str, ...] = tuple(_BUILDERS)
+
+
+def _check_name(name: str) -> None:
+    if name not in _BUILDERS:
+        raise ValueError(f"Unknown environment {name!r}; valid names: {', '.join(ENV_NAMES)}.")
+
+
+def register_env(name: str, build: Callable[[], EnvCore]) -> None:
+    """Makes `make_env(name, ...)` build env `name`'s core with `build()` from now on, in this process.
+
+    For a variant of one of `ENV_NAMES`, such as a brax env with other MJX solver settings
+    (`benchmarks/solver_training.py`):
+
+      register_env("halfcheetah", functools.partial(brax_core, "halfcheetah", {"opt.iterations": 4}))
+
+    Only the names of `ENV_NAMES` can be given another builder: the configuration validates env
+    names against its own list (`cnap_jax.config.ENVS`) without importing MuJoCo.
+
+    Raises:
+        ValueError: `name` is not one of `ENV_NAMES`.
+    """
+    _check_name(name)
+    _BUILDERS[name] = build
+
+
+def make_env(name: str, num_envs: int, episode_length: int | None = None) -> VectorEnv:
+    """Builds `num_envs` copies of environment `name` behind one batched interface.
+
+    Args:
+        name: one of `ENV_NAMES`.
+        num_envs: B >= 1.
+        episode_length: time limit in steps; None takes the reference limit (999 for
+            mountaincar, as gymnasium's MountainCarContinuous-v0; 1000 for the MuJoCo envs).
+
+    Returns:
+        The environment; compiling its `reset`/`step` is left to the caller's jit.
+
+    Raises:
+        ValueError: unknown name (checked before any model is loaded), num_envs < 1 or
+            episode_length < 1.
+    """
+    _check_name(name)
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be at least 1, got {num_envs}.")
+    if episode_length is not None and episode_length < 1:
+        raise ValueError(f"episode_length must be at least 1, got {episode_length}.")
+    core = _BUILDERS[name]()
+    if episode_length is None:
+        episode_length = core.default_episode_length
+    return VectorEnv(name, num_envs, episode_length, core)

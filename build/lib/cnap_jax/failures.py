@@ -1,0 +1,175 @@
+"""One sentence per expected failure, instead of a traceback; `--debug` shows the traceback.
+
+`describe(error)` turns the failures a user can meet and fix (a full disk, a path that
+cannot be written, the device's memory, a run folder in use) into one sentence that says
+what happened, where, and what to do. `quiet_library_noise()` silences what orbax,
+tensorstore and asyncio print around such a failure: the tracebacks of their background
+threads and of the event loops they close, which bury the one useful line.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import logging
+import os
+import re
+import sys
+import threading
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+import jax
+
+from cnap_jax.config import ConfigError
+
+OUT_OF_MEMORY_ADVICE = "lower --num-envs, --unroll-length or --seeds (or --minibatches' minibatch size by raising --minibatches)"
+
+
+class WriteFailed(RuntimeError):
+    """Writing a file of the run folder failed; the message names the path, the size and the cause.
+
+    Args:
+      path: the file or folder being written.
+      size: bytes being written.
+      cause: the error that stopped it.
+    """
+
+    def __init__(self, path: Path, size: int, cause: BaseException):
+        self.path, self.size, self.cause = Path(path), size, cause
+        self.disk_full = _is_disk_full(cause)
+        what = "the disk is full" if self.disk_full else f"a write failed ({first_line(cause)})"
+        super().__init__(f"{what}: writing {format_bytes(size)} to {self.path} did not complete.")
+
+
+def format_bytes(size: float) -> str:
+    """`size` bytes in the largest unit that keeps it at least 1: 512 B, 7.4 kB, 58.3 GB."""
+    for unit in ("B", "kB", "MB", "GB"):
+        if size < 1000:
+            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
+        size /= 1000
+    return f"{size:.1f} TB"
+
+
+def first_line(error: BaseException, limit: int = 200) -> str:
+    """The first line of `error`'s message, cut to `limit` characters (tensorstore's run to pages of JSON)."""
+    text = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _is_disk_full(error: BaseException) -> bool:
+    # tensorstore reports ENOSPC as a ValueError naming the OS error code.
+    return getattr(error, "errno", None) == errno.ENOSPC or "No space left on device" in str(error)
+
+
+def _os_error_sentence(error: OSError) -> str:
+    path = error.filename or "a file"
+    sentences = {
+        errno.ENOSPC: f"the disk is full: writing {path} failed; free some space and run the command again.",
+        errno.EROFS: f"{path} is on a read-only file system; choose a writable place for it.",
+        errno.EACCES: f"no permission to write {path}; choose a writable place for it.",
+        errno.EPERM: f"no permission to write {path}; choose a writable place for it.",
+        errno.ENOTDIR: f"{path}: a part of this path is a file, not a folder.",
+        errno.ENOENT: f"{path} does not exist.",
+        errno.EISDIR: f"{path} is a folder, not a file.",
+    }
+    return sentences.get(error.errno, f"{path}: {error.strerror or first_line(error)}.")
+
+
+def check_writable_folder(out: Path) -> None:
+    """Raises ConfigError unless `out`, or the nearest folder above it that exists, is a writable folder."""
+    existing = out.absolute()
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ConfigError(f"--out {out}: {existing} is a file, not a folder; choose another --out.")
+    if not os.access(existing, os.W_OK):
+        raise ConfigError(f"--out {out}: {existing} cannot be written (a read-only file system or no permission); choose another --out.")
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Replaces the file `path` by `text` at once: a process killed meanwhile leaves the old file or the new, never part of one."""
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_text(text)
+    os.replace(temporary, path)
+
+
+def describe(error: BaseException) -> str | None:
+    """One sentence for an expected failure; None for an unexpected one, whose traceback should be seen."""
+    if isinstance(error, WriteFailed):
+        return str(error)
+    if isinstance(error, jax.errors.JaxRuntimeError) and "RESOURCE_EXHAUSTED" in str(error):
+        requested = re.search(r"allocate (\d+) bytes", str(error))
+        amount = f" ({format_bytes(int(requested.group(1)))} requested)" if requested else ""
+        return f"the device ran out of memory{amount}; {OUT_OF_MEMORY_ADVICE}."
+    if isinstance(error, OSError):
+        return _os_error_sentence(error)
+    if _is_disk_full(error):
+        return f"the disk is full: {first_line(error)}"
+    return None
+
+
+def report(error: BaseException, debug: bool, hint: str = "") -> int:
+    """Prints `error: <sentence> <hint>` (the hint: what to do next) and returns exit code 1.
+
+    Re-raises what `describe` does not know, and everything with `debug`.
+    """
+    sentence = describe(error)
+    if debug or sentence is None:
+        raise error
+    print(f"error: {sentence}" + (f" {hint}" if hint else ""), file=sys.stderr)
+    return 1
+
+
+def close_all(closers: Iterable[Callable[[], None]], failing: BaseException | None = None) -> None:
+    """Calls every closer, then raises the first error one of them raised.
+
+    Args:
+      closers: what to close, in order.
+      failing: the error that ends the block being closed, if any. When it is a failed write,
+        closing (which writes the rest to the same disk) would only fail again and hide it,
+        so the closers' errors are dropped; any other error leaves them to propagate.
+    """
+    errors = []
+    for close in closers:
+        try:
+            close()
+        except Exception as error:  # noqa: BLE001 - the first one is raised below.
+            errors.append(error)
+    if errors and not (failing is not None and (isinstance(failing, (WriteFailed, OSError)) or _is_disk_full(failing))):
+        raise errors[0]
+
+
+class _DropLibraryNoise(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return False
+
+
+def _is_noise(exception_type: type, value: BaseException) -> bool:
+    return isinstance(value, RuntimeError) and str(value) == "Event loop is closed"
+
+
+@contextlib.contextmanager
+def quiet_library_noise(debug: bool = False) -> Iterator[None]:
+    """Silences orbax's, tensorstore's and asyncio's error logs and their background threads' tracebacks.
+
+    What they report also reaches the main thread as the exception that `describe` turns
+    into a sentence; with `debug` nothing is silenced.
+    """
+    if debug:
+        yield
+        return
+    loggers = [logging.getLogger(name) for name in ("absl", "asyncio")]
+    drop = _DropLibraryNoise()
+    previous_hooks = (sys.excepthook, threading.excepthook, sys.unraisablehook)
+    sys.excepthook = lambda kind, value, trace: None if _is_noise(kind, value) else previous_hooks[0](kind, value, trace)
+    threading.excepthook = lambda hook_args: None if _is_noise(hook_args.exc_type, hook_args.exc_value) else previous_hooks[1](hook_args)
+    sys.unraisablehook = lambda hook_args: None if _is_noise(hook_args.exc_type, hook_args.exc_value) else previous_hooks[2](hook_args)
+    for logger in loggers:
+        logger.addFilter(drop)
+    try:
+        yield
+    finally:
+        for logger in loggers:
+            logger.removeFilter(drop)
+        sys.excepthook, threading.excepthook, sys.unraisablehook = previous_hooks

@@ -1,0 +1,69 @@
+"""`python -m cnap_jax.pretrain`: pretrains a value-iteration executor, measures it on held-out MDPs and saves it.
+
+The training and the measures are `cnap_jax.gnn_executor.imitation`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import flax
+import jax
+import tyro
+
+from cnap_jax.gnn_executor.imitation import PretrainConfig, evaluate, held_out_graphs, summarize, train
+from cnap_jax.gnn_executor.processor import save_executor
+
+
+def main(config: PretrainConfig) -> dict:
+    """Trains, evaluates and saves an executor; prints the wall time; returns the manifest."""
+    start, start_cpu = time.perf_counter(), time.process_time()
+    params, losses = train(config)
+    train_seconds = time.perf_counter() - start
+    metrics = summarize(evaluate(params, held_out_graphs(config), config.vi_steps, config.vi_tolerance))
+    manifest = {
+        "graph_type": config.graph,
+        "num_states": config.states,
+        "num_actions": config.actions,
+        "hidden": config.hidden,
+        "train_steps": config.train_steps,
+        "config": {
+            field.name: str(value) if isinstance(value, Path) else value
+            for field in dataclasses.fields(config)
+            for value in [getattr(config, field.name)]
+        },
+        "held_out": {
+            "graphs": f"{config.eval_graphs} x {config.states} states x {config.actions} actions",
+            "key": f"fold_in(key({config.seed}), 1)",
+            "metrics": metrics,
+        },
+        "train_losses": [float(f"{loss:.4g}") for loss in losses],
+        "train_seconds": round(train_seconds, 1),
+        "wall_seconds": round(time.perf_counter() - start, 1),
+        "device": jax.devices()[0].device_kind,
+        "jax_version": jax.__version__,
+        "flax_version": flax.__version__,
+        "python_version": platform.python_version(),
+        "command": shlex.join(["python", "-m", "cnap_jax.pretrain", *sys.argv[1:]]),
+    }
+    manifest = save_executor(config.out_dir, params, manifest)
+    wall_seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - start_cpu
+    print(f"held-out metrics ({manifest['held_out']['graphs']}): {json.dumps(metrics)}")
+    print(f"wrote {config.out_dir}")
+    print(f"pretraining wall time: {wall_seconds:.1f} s (training {train_seconds:.1f} s; CPU time {cpu_seconds:.1f} s)")
+    return manifest
+
+
+def command() -> None:
+    """The `cnap-pretrain` command: `main` with the settings of the command line."""
+    main(tyro.cli(PretrainConfig))
+
+
+if __name__ == "__main__":
+    command()

@@ -1,0 +1,165 @@
+"""Metrics of a run folder: `metrics.csv`, TensorBoard event files and, optionally, Weights & Biases.
+
+Every metric the training loop returns is logged (`train/...`, `loss/...`, and CNAP's
+transition-loss terms and sampler statistics when the agent has them), per seed and update;
+the final evaluation adds `eval/...`. TensorBoard gets one folder per seed,
+`tensorboard/seed_<i>/`, with environment steps on the x axis.
+
+A resumed run first drops what was logged after its checkpoint, so that the files read as
+if the run had never stopped: rows of `metrics.csv` past the checkpoint are removed, and
+TensorBoard is told to purge the steps it will write again.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+from pathlib import Path
+
+import numpy as np
+import tensorboardX
+
+from cnap_jax.config import TrainConfig
+from cnap_jax.failures import WriteFailed, write_atomically
+
+METRICS_FILE = "metrics.csv"
+TENSORBOARD_DIR = "tensorboard"
+
+
+def _complete_lines(path: Path) -> list[str]:
+    """The lines of a file that end with a newline (a process killed mid-write leaves one that does not)."""
+    lines = path.read_text().splitlines(keepends=True)
+    return [line for line in lines if line.endswith("\n")]
+
+
+def _truncate_metrics(path: Path, last_update: int) -> None:
+    """Keeps the header and the rows of updates up to `last_update`; replaces the file atomically."""
+    lines = _complete_lines(path)
+    if not lines:
+        path.unlink()
+        return
+    header = next(csv.reader([lines[0]]))
+    update_column = header.index("update")
+    kept = [lines[0]] + [line for line in lines[1:] if int(next(csv.reader([line]))[update_column]) <= last_update]
+    write_atomically(path, "".join(kept))
+
+
+def read_metrics(run_dir: Path) -> dict[str, np.ndarray]:
+    """A run's `metrics.csv` as arrays `[S, U]` per metric, plus `update` `[U]`.
+
+    Raises:
+      FileNotFoundError: the run folder has no metrics.csv.
+    """
+    path = Path(run_dir) / METRICS_FILE
+    rows = list(csv.DictReader(io.StringIO("".join(_complete_lines(path)))))
+    seeds = sorted({int(row["seed"]) for row in rows})
+    updates = sorted({int(row["update"]) for row in rows})
+    names = [name for name in rows[0] if name not in ("seed", "update")] if rows else []
+    metrics = {name: np.full((len(seeds), len(updates)), np.nan) for name in names}
+    seed_index = {seed: i for i, seed in enumerate(seeds)}
+    update_index = {update: i for i, update in enumerate(updates)}
+    for row in rows:
+        i, j = seed_index[int(row["seed"])], update_index[int(row["update"])]
+        for name in names:
+            metrics[name][i, j] = float(row[name])
+    metrics["update"] = np.asarray(updates)
+    return metrics
+
+
+class RunLogger:
+    """Writes a run's metrics to `metrics.csv`, TensorBoard and, if asked, Weights & Biases.
+
+    Args:
+      run_dir: the run folder.
+      config: the run's configuration.
+      resumed_from: the update of the checkpoint a resumed run continues from; what was
+        logged after it is dropped. None for a new run.
+      wandb_project: log to this Weights & Biases project too (needs `pip install wandb`);
+        None: off.
+    """
+
+    def __init__(self, run_dir: Path, config: TrainConfig, resumed_from: int | None = None, wandb_project: str | None = None):
+        self.run_dir = Path(run_dir)
+        self.batch_size = config.ppo.batch_size
+        self._csv_path = self.run_dir / METRICS_FILE
+        if resumed_from is not None and self._csv_path.exists():
+            _truncate_metrics(self._csv_path, resumed_from)
+        self._csv_file = self._csv_path.open("a", newline="")
+        self._names: list[str] | None = None
+        # TensorBoard hides the events of earlier files from purge_step on.
+        purge_step = None if resumed_from is None else resumed_from * self.batch_size + 1
+        self._writers = [
+            tensorboardX.SummaryWriter(str(self.run_dir / TENSORBOARD_DIR / f"seed_{seed}"), purge_step=purge_step)
+            for seed in range(config.num_seeds)
+        ]
+        self._wandb = None
+        if wandb_project is not None:
+            self._wandb = _start_wandb(self.run_dir, config, wandb_project)
+
+    def log_updates(self, metrics: dict[str, np.ndarray], first_update: int) -> None:
+        """Logs a chunk of updates.
+
+        Args:
+          metrics: name -> `[S, C]` values of C consecutive updates.
+          first_update: the update number (1-based) of the first column.
+        """
+        names = sorted(metrics)
+        rows = io.StringIO()
+        csv_rows = csv.writer(rows, lineterminator="\n")
+        if self._names is None:
+            self._names = names
+            if self._csv_file.tell() == 0:
+                csv_rows.writerow(["seed", "update"] + names)
+        num_seeds, num_updates = metrics[names[0]].shape
+        for offset in range(num_updates):
+            update = first_update + offset
+            env_steps = update * self.batch_size
+            for seed in range(num_seeds):
+                values = [float(metrics[name][seed, offset]) for name in names]
+                csv_rows.writerow([seed, update] + values)
+                for name, value in zip(names, values):
+                    if np.isfinite(value):  # NaN marks "no episode ended in this update".
+                        self._writers[seed].add_scalar(name, value, env_steps)
+            if self._wandb is not None:
+                self._wandb.log({name: float(np.nanmean(metrics[name][:, offset])) for name in names}, step=update)
+        try:
+            self._csv_file.write(rows.getvalue())
+            self._csv_file.flush()
+        except OSError as error:
+            raise WriteFailed(self._csv_path, len(rows.getvalue()), error) from error
+        for writer in self._writers:
+            writer.flush()
+
+    def log_eval(self, returns: dict[str, np.ndarray], update: int) -> None:
+        """Logs the final evaluation: mode -> returns `[S, E]`, as `eval/<mode>_return` and its std."""
+        for seed, writer in enumerate(self._writers):
+            for mode, mode_returns in returns.items():
+                writer.add_scalar(f"eval/{mode}_return", float(mode_returns[seed].mean()), update * self.batch_size)
+                writer.add_scalar(f"eval/{mode}_return_std", float(mode_returns[seed].std()), update * self.batch_size)
+            writer.flush()
+        if self._wandb is not None:
+            self._wandb.log({f"eval/{mode}_return": float(r.mean()) for mode, r in returns.items()}, step=update)
+
+    def close(self) -> None:
+        self._csv_file.close()
+        for writer in self._writers:
+            writer.close()
+        if self._wandb is not None:
+            self._wandb.finish()
+
+
+def _start_wandb(run_dir: Path, config: TrainConfig, project: str):
+    """A Weights & Biases run named and identified by the run folder, so that --resume continues it."""
+    try:
+        import wandb  # Optional: only --wandb needs it.
+    except ImportError as error:
+        raise RuntimeError("--wandb needs the wandb package: pip install wandb") from error
+    return wandb.init(
+        project=project,
+        name=run_dir.name,
+        id=run_dir.name,
+        resume="allow",
+        dir=str(run_dir),
+        config=dataclasses.asdict(config),
+    )

@@ -1,0 +1,127 @@
+"""Training on several devices: environments sharded over a mesh, or seeds placed per device.
+
+One code path for any number of devices: a run is the same jitted, seed-vmapped program as on
+one device, with `jax.sharding` annotations on its inputs and outputs, and XLA partitions it.
+
+* `data` mode: the environments (and everything with their batch axis: env state, per-env
+  RNG keys, the reward scaler's per-env returns) are split along the mesh's one axis;
+  parameters, optimizer state and normalizer statistics are replicated. The gradient of the
+  global minibatch and the statistics of the global batch are reduced across devices by the
+  partitioned program, so a run on n devices computes what the run on one device computes.
+* `seeds` mode: independent seeds (a sweep) are placed on different devices; nothing is
+  communicated.
+
+A single device is the mesh of size 1. Several hosts: call `initialize_distributed()` first
+(every process runs the same command), then the mesh spans every host's devices.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from cnap_jax.config import ConfigError
+from cnap_jax.training.loop import Trainer
+from cnap_jax.training.records import Metrics, TrainState
+from cnap_jax.training.seeds import vmap_seeds
+
+DEVICE_AXIS = "devices"
+MODES = ("data", "seeds")
+
+
+def initialize_distributed() -> bool:
+    """Joins a multi-host run described by the standard environment variables.
+
+    `JAX_COORDINATOR_ADDRESS` (host:port of process 0), `JAX_NUM_PROCESSES` and
+    `JAX_PROCESS_ID`; cluster launchers that jax detects by itself (SLURM, for instance)
+    need only `JAX_COORDINATOR_ADDRESS` unset and `CNAP_DISTRIBUTED=1`. Returns whether a
+    distributed run was initialized.
+    """
+    address = os.environ.get("JAX_COORDINATOR_ADDRESS")
+    if address:
+        jax.distributed.initialize(
+            coordinator_address=address,
+            num_processes=int(os.environ["JAX_NUM_PROCESSES"]),
+            process_id=int(os.environ["JAX_PROCESS_ID"]),
+        )
+        return True
+    if os.environ.get("CNAP_DISTRIBUTED") == "1":
+        jax.distributed.initialize()
+        return True
+    return False
+
+
+def make_mesh(num_devices: int = 0) -> Mesh:
+    """A one-axis mesh over the first `num_devices` devices (0: all of them)."""
+    devices = jax.devices()
+    if num_devices < 0 or num_devices > len(devices):
+        raise ConfigError(f"devices must lie in [0, {len(devices)}] (0: all); got {num_devices}.")
+    chosen = devices[: num_devices or len(devices)]
+    return Mesh(np.array(chosen), (DEVICE_AXIS,))
+
+
+def check_divisible(trainer: Trainer, mesh: Mesh, mode: str) -> None:
+    """Stops with one sentence when the work does not split evenly over the mesh."""
+    if mode not in MODES:
+        raise ConfigError(f"parallel mode must be one of {', '.join(MODES)}; got {mode!r}.")
+    size = mesh.devices.size
+    config = trainer.config
+    if mode == "data" and config.ppo.num_envs % size:
+        raise ConfigError(f"ppo.num_envs ({config.ppo.num_envs}) must be a multiple of the {size} devices.")
+    if mode == "seeds" and config.num_seeds % size:
+        raise ConfigError(f"num_seeds ({config.num_seeds}) must be a multiple of the {size} devices.")
+
+
+def state_shardings(states: Any, mesh: Mesh, mode: str) -> Any:
+    """Shardings for seed-stacked train states `[S, ...]` (shapes or arrays)."""
+    if mode == "seeds":
+        return jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec(DEVICE_AXIS)), states)
+    replicated = NamedSharding(mesh, PartitionSpec())
+    per_env = NamedSharding(mesh, PartitionSpec(None, DEVICE_AXIS))
+    shardings = jax.tree.map(lambda _: replicated, states)
+    return shardings.replace(
+        env_state=jax.tree.map(lambda _: per_env, states.env_state),
+        reward_scaler=shardings.reward_scaler.replace(discounted_return=per_env),
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Where the arrays of a seed-stacked training program live on a mesh."""
+
+    states: Any
+    """Shardings of the train states `[S, ...]`, one per leaf."""
+    per_seed: NamedSharding
+    """Sharding of arrays with only a leading seed axis `[S, ...]`: keys, metrics."""
+
+
+def make_layout(trainer: Trainer, keys: jax.Array, mesh: Mesh, mode: str) -> Layout:
+    """The layout of the training program that starts from the seed keys `keys [S]`."""
+    check_divisible(trainer, mesh, mode)
+    states = jax.eval_shape(trainer.init_seeds, keys)
+    per_seed = NamedSharding(mesh, PartitionSpec(DEVICE_AXIS) if mode == "seeds" else PartitionSpec())
+    return Layout(states=state_shardings(states, mesh, mode), per_seed=per_seed)
+
+
+def parallel_functions(
+    trainer: Trainer, keys: jax.Array, mesh: Mesh, mode: str, num_updates: int
+) -> tuple[Callable[[jax.Array], TrainState], Callable[[TrainState], tuple[TrainState, Metrics]]]:
+    """Jitted `init(keys [S])` and `run(states)` (num_updates iterations) laid out on `mesh`.
+
+    Metrics come back replicated in `data` mode and split by seed in `seeds` mode.
+    """
+    layout = make_layout(trainer, keys, mesh, mode)
+    parallel_init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
+    parallel_run = jax.jit(
+        vmap_seeds(lambda s: trainer.run(s, num_updates)),
+        in_shardings=(layout.states,),
+        out_shardings=(layout.states, layout.per_seed),
+        donate_argnums=0,
+    )
+    return parallel_init, parallel_run

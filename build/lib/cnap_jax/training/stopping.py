@@ -1,0 +1,114 @@
+"""Graceful stops: SIGTERM, SIGINT and a time limit end training at the next chunk boundary.
+
+Schedulers send SIGTERM some time before they kill a job, and Ctrl-C sends SIGINT. Either
+one, or a time limit about to run out, asks training to stop; the training loop checks
+between jitted chunks, saves a checkpoint and raises `TrainingStopped`, whose message names
+the checkpoint and the command that continues the run. A second SIGINT interrupts at once
+(`KeyboardInterrupt`), for a user who will not wait for the chunk in flight.
+
+Exit codes follow the shell's 128 + signal convention (143 for SIGTERM, 130 for SIGINT); a
+time limit exits with 124, as `timeout(1)` does, so that a job script can tell "continue me"
+from a failure.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import jax
+import numpy as np
+
+from cnap_jax.training.checkpoints import RunCheckpointer
+
+TIME_LIMIT_EXIT_CODE = 124
+
+
+class TrainingStopped(Exception):
+    """Training stopped on request after saving a checkpoint; the message says where and how to continue."""
+
+    def __init__(self, message: str, exit_code: int):
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+class StopRequests:
+    """What asks a training loop to stop: a signal received, or a time limit that the next chunk would pass.
+
+    Args:
+      time_limit: seconds this process may train for, counted from the object's creation;
+        None: no limit.
+    """
+
+    def __init__(self, time_limit: float | None = None):
+        self._deadline = None if time_limit is None else time.monotonic() + time_limit
+        self.signal_number: int | None = None
+
+    def receive(self, signal_number: int, frame: object) -> None:
+        """The signal handler: the first SIGTERM or SIGINT asks for a stop, a second SIGINT interrupts."""
+        if self.signal_number == signal.SIGINT and signal_number == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signal_number = signal_number
+        print(
+            f"{signal.Signals(signal_number).name} received: stopping after the chunk in flight "
+            "(Ctrl-C again stops at once, without saving it).", file=sys.stderr,
+        )
+
+    def reason(self, next_chunk_seconds: float = 0.0) -> tuple[str, int] | None:
+        """Why to stop before a chunk expected to take `next_chunk_seconds`, and the exit code; None: go on."""
+        if self.signal_number is not None:
+            return signal.Signals(self.signal_number).name, 128 + self.signal_number
+        if self._deadline is not None and time.monotonic() + next_chunk_seconds > self._deadline:
+            return "the time limit", TIME_LIMIT_EXIT_CODE
+        return None
+
+
+@contextlib.contextmanager
+def stop_requests(time_limit: float | None = None) -> Iterator[StopRequests]:
+    """Catches SIGTERM and SIGINT for the duration of the block, restoring the previous handlers after it.
+
+    Only the main thread can install signal handlers; elsewhere only the time limit applies.
+    """
+    requests = StopRequests(time_limit)
+    if threading.current_thread() is not threading.main_thread():
+        yield requests
+        return
+    caught = (signal.SIGTERM, signal.SIGINT)
+    previous = {number: signal.signal(number, requests.receive) for number in caught}
+    try:
+        yield requests
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+
+
+RESUME_COMMAND = "python -m cnap_jax.train --resume"
+"""The command that continues a run, followed by its folder."""
+
+
+def stop_if_requested(stop: StopRequests, next_chunk_seconds: float, states: Any, checkpointer: RunCheckpointer) -> None:
+    """Saves the train states of all seeds `[S, ...]` and raises `TrainingStopped` if `stop` asks for it.
+
+    Args:
+      stop: what may ask training to stop.
+      next_chunk_seconds: how long the next chunk is expected to take (for the time limit).
+      states: the train states after the last chunk.
+      checkpointer: the run's; the states are saved unless they already are.
+    """
+    requested = stop.reason(next_chunk_seconds)
+    if requested is None:
+        return
+    reason, exit_code = requested
+    step = int(np.asarray(jax.device_get(states.update)).flat[0])
+    if checkpointer.latest_step() != step:
+        checkpointer.save(states)
+    raise TrainingStopped(
+        f"stopped by {reason} after update {step} of {checkpointer.config.ppo.num_updates}; checkpoint "
+        f"{checkpointer.step_path(step)} saved. Continue with: {RESUME_COMMAND} {checkpointer.directory.parent}",
+        exit_code,
+    )
