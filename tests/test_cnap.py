@@ -23,29 +23,41 @@ def processor():
     return processor_params_of(init_executor(jax.random.PRNGKey(0), 50))
 
 
-def make_agent(processor, sampler="manual_gaussian", action_dim=2, num_bins=5, num_neighbours=3, depth=2):
+def make_agent(processor, sampler="manual_gaussian", action_dim=2, num_bins=5, num_neighbours=3, depth=2, samplers=None):
+    """`samplers`, if given, are lanes (see `CNAPNetwork`) and `sampler` is unused."""
     if sampler == "expand_all":
         num_neighbours = num_bins**action_dim
-    tree = TreeSpec(action_dim, num_bins, num_neighbours, depth, (sampler,), gumbel_temperature=1.0, gamma=0.99)
+    tree = TreeSpec(action_dim, num_bins, num_neighbours, depth, samplers or (sampler,), gumbel_temperature=1.0, gamma=0.99)
     network = CNAPNetwork(tree=tree, hidden_size=8, embedding_size=6, transition_hidden_size=8, executor_hidden_size=50)
     return CNAPAgent(network, processor, transition_coef=1e-3, transition_hinge=1.0, transition_sigma=0.5)
 
 
-# Every sampler jitted; op-by-op (slow to dispatch) for one parameter-free and one learned sampler.
-@pytest.mark.parametrize(
-    "sampler, jit",
-    [(sampler, True) for sampler in SAMPLERS] + [("manual_gaussian", False), ("learned_sampling", False)],
-)
-def test_every_sampler_gives_finite_outputs(sampler, jit, processor):
-    agent = make_agent(processor, sampler, depth=1 if sampler == "expand_all" else 2)
-    params = agent.init(jax.random.PRNGKey(1), 4)
-    apply = jax.jit(agent.apply) if jit else agent.apply
-    output = apply(params, jnp.linspace(-1, 1, 4), jax.random.PRNGKey(2))
+def assert_finite_output(output):
     assert output.logits.shape == (2, 5)
     assert output.value.shape == ()
     assert np.isfinite(output.logits).all() and np.isfinite(output.value)
     for value in output.aux.values():
         assert np.isfinite(value)
+
+
+# Expand-all jitted (its K differs from the others'); op-by-op (slow to dispatch) for one
+# parameter-free and one learned sampler. The other samplers: next test.
+@pytest.mark.parametrize("sampler, jit", [("expand_all", True), ("manual_gaussian", False), ("learned_sampling", False)])
+def test_sampler_gives_finite_outputs(sampler, jit, processor):
+    agent = make_agent(processor, sampler, depth=1 if sampler == "expand_all" else 2)
+    params = agent.init(jax.random.PRNGKey(1), 4)
+    apply = jax.jit(agent.apply) if jit else agent.apply
+    assert_finite_output(apply(params, jnp.linspace(-1, 1, 4), jax.random.PRNGKey(2)))
+
+
+def test_every_other_sampler_gives_finite_outputs_as_a_lane_of_one_program(processor):
+    """Each lane plans with its sampler alone (`CNAPNetwork`), and one compilation serves them all."""
+    lane_samplers = tuple(name for name, spec in SAMPLERS.items() if not spec.expands_every_action)
+    agent = make_agent(processor, samplers=lane_samplers)
+    apply = jax.jit(agent.apply)
+    for lane in range(len(lane_samplers)):
+        params = agent.init(jax.random.PRNGKey(1), 4, lane)
+        assert_finite_output(apply(params, jnp.linspace(-1, 1, 4), jax.random.PRNGKey(2)))
 
 
 def test_tree_children_hang_under_their_parents(processor):
