@@ -1,1 +1,0 @@
-"""Agents: the PPO Baseline and CNAP networks, their samplers, action distributions and bins."""

@@ -1,1 +1,0 @@
-"""Training: the jitted PPO loop and what it needs (losses, normalization, parallel runs, checkpoints, logs)."""
