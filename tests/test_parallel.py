@@ -42,5 +42,5 @@ def test_cli_on_four_devices_equals_one_device():
     assert results["cli_4_vs_1"] < 1e-5
 
 
-def test_seed_sweep_equals_separate_runs(results):
-    assert results["sweep_vs_alone"] < 1e-5
+def test_seed_sweep_equals_vmapped_seeds(results):
+    assert results["sweep_vs_one"] < 1e-5

@@ -1,4 +1,4 @@
-"""Trains a tiny MountainCar run on 1 and 4 devices and as a seed sweep, or with --cli on 1 device and
+"""Trains a tiny MountainCar run on 1 and 4 devices and as a seed sweep over 4, or with --cli on 1 device and
 through the CLI on 4; prints one JSON line of differences.
 
 Run with XLA_FLAGS=--xla_force_host_platform_device_count=4 (tests/test_parallel.py does):
@@ -57,11 +57,9 @@ if "--cli" in sys.argv:
 else:
     four, four_shards, metrics = trained(4, "data")
     sweep, sweep_shards, _ = trained(4, "seeds")
-    alone = [jax.device_get(jax.jit(trainer.train)(key)[0].params) for key in keys]
     results["data_1_vs_4"] = max_difference(one, four)
-    results["sweep_vs_alone"] = max(
-        max_difference(jax.tree.map(lambda x: x[i], sweep), alone[i]) for i in range(4)  # noqa: B023 (called within its iteration)
-    )
+    # Against the seeds vmapped on one device: tests/test_loop.py checks those equal each seed trained alone.
+    results["sweep_vs_one"] = max_difference(sweep, one)
     results["shards"] = [sorted(one_shards), sorted(four_shards), sorted(sweep_shards)]
     results["finite_metrics"] = bool(np.isfinite(np.asarray(metrics["loss/total"])).all())
 print(json.dumps(results))
