@@ -13,8 +13,10 @@ Environments (`ENV_NAMES`):
   mountaincar: gymnasium's MountainCarContinuous-v0, in plain JAX (`mountaincar.py`).
   swimmer: gymnasium's Swimmer-v5 on MuJoCo MJX (brax's swimmer refuses the mjx backend).
   halfcheetah, humanoid, humanoidstandup, ant, hopper, walker2d: brax's envs, mjx backend.
-  (The MuJoCo ones are in `mujoco_envs.py`.) `register_env` replaces the builder of one of
-  them for the rest of the process, e.g. with other MJX solver settings.
+  (The MuJoCo ones are in `mujoco_envs.py`, imported when one of them is first built: MuJoCo,
+  MJX and brax take about a second to import, which MountainCar runs need not pay.)
+  `register_env` replaces the builder of one of them for the rest of the process, e.g. with
+  other MJX solver settings.
 
 Typical use:
   env = make_env("hopper", num_envs=2048)
@@ -25,12 +27,12 @@ Typical use:
 
 from __future__ import annotations
 
-import functools
+import importlib
 from collections.abc import Callable
+from typing import Any
 
 from cnap_jax.envs.core import Box, EnvCore
 from cnap_jax.envs.mountaincar import mountaincar_core
-from cnap_jax.envs.mujoco_envs import FAST_HUMANOID_SOLVER, brax_core, swimmer_core
 from cnap_jax.envs.vector_env import EnvState, VectorEnv
 
 __all__ = [
@@ -38,16 +40,31 @@ __all__ = [
     "mountaincar_core", "register_env", "swimmer_core",
 ]
 
+_MUJOCO_ENVS_NAMES = ("FAST_HUMANOID_SOLVER", "brax_core", "swimmer_core")
+
+
+def __getattr__(name: str) -> Any:
+    """`envs.brax_core`, `envs.swimmer_core` and `envs.FAST_HUMANOID_SOLVER`, from `mujoco_envs` on first use."""
+    if name in _MUJOCO_ENVS_NAMES:
+        return getattr(importlib.import_module("cnap_jax.envs.mujoco_envs"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _mujoco_builder(builder: str, *args: Any) -> Callable[[], EnvCore]:
+    """`mujoco_envs.<builder>(*args)`, importing `mujoco_envs` only when it builds."""
+    return lambda: getattr(importlib.import_module("cnap_jax.envs.mujoco_envs"), builder)(*args)
+
+
 # Builders run only in make_env: loading a model costs about a second, compiling it far more.
 _BUILDERS: dict[str, Callable[[], EnvCore]] = {
     "mountaincar": mountaincar_core,
-    "swimmer": swimmer_core,
-    "halfcheetah": functools.partial(brax_core, "halfcheetah"),
-    "humanoid": functools.partial(brax_core, "humanoid"),
-    "humanoidstandup": functools.partial(brax_core, "humanoidstandup", FAST_HUMANOID_SOLVER),
-    "ant": functools.partial(brax_core, "ant"),
-    "hopper": functools.partial(brax_core, "hopper"),
-    "walker2d": functools.partial(brax_core, "walker2d"),
+    "swimmer": _mujoco_builder("swimmer_core"),
+    "halfcheetah": _mujoco_builder("brax_core", "halfcheetah"),
+    "humanoid": _mujoco_builder("brax_core", "humanoid"),
+    "humanoidstandup": _mujoco_builder("humanoidstandup_core"),
+    "ant": _mujoco_builder("brax_core", "ant"),
+    "hopper": _mujoco_builder("brax_core", "hopper"),
+    "walker2d": _mujoco_builder("brax_core", "walker2d"),
 }
 ENV_NAMES: tuple[str, ...] = tuple(_BUILDERS)
 

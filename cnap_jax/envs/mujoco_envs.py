@@ -122,3 +122,8 @@ def brax_core(brax_name: str, solver_options: dict[str, Any] | None = None) -> E
         return state, state.obs, state.reward, state.done > 0.5
 
     return EnvCore(reset, step, action_spec, default_episode_length=1000)
+
+
+def humanoidstandup_core() -> EnvCore:
+    """brax's HumanoidStandup with `FAST_HUMANOID_SOLVER`, the solver brax's humanoid uses."""
+    return brax_core("humanoidstandup", FAST_HUMANOID_SOLVER)
