@@ -117,7 +117,7 @@ def test_learned_samplers_receive_gradients(sampler, names, processor):
     def value(params):
         return agent.apply(params, jnp.linspace(-1, 1, 4), jax.random.PRNGKey(3)).value
 
-    grads = jax.grad(value)(params)["params"]
+    grads = jax.jit(jax.grad(value))(params)["params"]  # Compiled: seconds faster than op by op.
     for name in names:
         norm = optax.tree.norm(grads[name])
         assert np.isfinite(norm) and norm > 0, name
