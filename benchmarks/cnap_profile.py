@@ -9,7 +9,10 @@ For the same env, batch and widths as `throughput.py` (default: humanoid, the `f
   rollout's batch of observations (encoder + tree growth, executor rounds, heads), of the
   whole forward pass, and of one minibatch gradient step, beside PPO's;
 * kernels: instructions of the optimized program of one minibatch step outside loops
-  (fusions, library calls, copies), a proxy for the kernels it launches.
+  (fusions, library calls, copies), a proxy for the kernels it launches;
+* with `--flat-optimizer`, the same minibatch step with clipping and Adam on one flat vector
+  of all parameters (`optax.flatten`) instead of leaf by leaf: a lever on the number of
+  kernels that the library does not use (it changes the global norm's summation order).
 
   python benchmarks/cnap_profile.py --json-out profile.json [--trace-dir DIR]
 """
@@ -26,6 +29,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import tyro
 from throughput import benchmark_config
 
@@ -58,6 +62,8 @@ class Args:
     """Tree depths to profile."""
     tree_precisions: tuple[str, ...] = ("default",)
     """CNAP: matmul algorithms of the tree to profile at each depth (`agent.tree_precision`)."""
+    flat_optimizer: bool = False
+    """Also time the minibatch step with the optimizer on one flat parameter vector (`optax.flatten`)."""
     skip_compile: bool = False
     """Leave out the compile seconds of one `Trainer.run` update (the physics' share dominates them)."""
     repeats: int = 20
@@ -118,16 +124,19 @@ def profile_agent(trainer, args: Args) -> dict:
     batch = minibatch(trainer, params, config.ppo.minibatch_size, jax.random.PRNGKey(1))
     rollout_obs, rollout_keys = batch.obs[: args.num_envs], batch.agent_key[: args.num_envs]
     forward = jax.jit(functools.partial(acting.batched_apply, agent))
-    step = jax.jit(functools.partial(minibatch_step, agent=agent, optimizer=trainer.optimizer, config=config))
-    optimization = OptimizationState(params=params, opt_state=trainer.optimizer.init(params), key=jax.random.PRNGKey(2))
-    result = {
-        "forward_ms": median_milliseconds(forward, params, rollout_obs, rollout_keys, repeats=args.repeats),
-        "minibatch_step_ms": median_milliseconds(step, optimization, batch, repeats=args.repeats),
-        "minibatch_step_instructions": launched_instructions(step.lower(optimization, batch).compile().as_text()),
-    }
+    result = {"forward_ms": median_milliseconds(forward, params, rollout_obs, rollout_keys, repeats=args.repeats)}
+    optimizers = {"": trainer.optimizer} | ({"_flat": optax.flatten(trainer.optimizer)} if args.flat_optimizer else {})
+    steps = {}
+    for suffix, optimizer in optimizers.items():
+        step = jax.jit(functools.partial(minibatch_step, agent=agent, optimizer=optimizer, config=config))
+        optimization = OptimizationState(params=params, opt_state=optimizer.init(params), key=jax.random.PRNGKey(2))
+        steps[suffix] = step, optimization
+        result[f"minibatch_step{suffix}_ms"] = median_milliseconds(step, optimization, batch, repeats=args.repeats)
+        result[f"minibatch_step{suffix}_instructions"] = launched_instructions(step.lower(optimization, batch).compile().as_text())
     if config.agent.kind == "cnap":
         result.update(cnap_parts(agent, params, rollout_obs, rollout_keys, args))
         if args.trace_dir:
+            step, optimization = steps[""]
             with jax.profiler.trace(args.trace_dir):
                 jax.block_until_ready(step(optimization, batch))
     return result
