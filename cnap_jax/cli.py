@@ -35,8 +35,8 @@ from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, pr
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
 from cnap_jax.runs.folder import RunFolder
-from cnap_jax.runs.run_folder import abstract_train_state, trainer_for
 from cnap_jax.runs.run_lock import RunLocked
+from cnap_jax.runs.trained import abstract_train_state, trainer_for
 from cnap_jax.runs.training_run import train_run
 from cnap_jax.training.checkpoints import Checkpoint, CheckpointError, CheckpointSettings, restore_latest, set_aside
 from cnap_jax.training.chunked import NonFiniteError, chunk_size

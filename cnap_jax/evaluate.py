@@ -22,8 +22,8 @@ import tyro  # noqa: E402
 
 from cnap_jax.envs import make_env  # noqa: E402
 from cnap_jax.failures import quiet_library_noise, report  # noqa: E402
-from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402  # noqa: E402
-from cnap_jax.runs.run_folder import TrainedRun, eval_keys, load_run, record_seed_episode  # noqa: E402  # noqa: E402
+from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402
+from cnap_jax.runs.trained import TrainedRun, eval_keys, load_run, record_seed_episode  # noqa: E402
 from cnap_jax.training.checkpoints import CheckpointError  # noqa: E402
 
 

@@ -2,7 +2,7 @@
 
 Paper protocol: 100 training episodes (20 rollouts of 5 parallel 999-step episodes), then
 the mean reward over 100 evaluation episodes per seed; all seeds of one row train in one
-jax.vmap. Training and evaluation keys are derived apart (`cnap_jax.runs.run_folder`), as in the
+jax.vmap. Training and evaluation keys are derived apart (`cnap_jax.runs.trained`), as in the
 training CLI. Two commands:
 
   python experiments/mountaincar.py measure --seeds 50               # every row, into results/
@@ -34,7 +34,7 @@ from cnap_jax.config import TrainConfig, preset
 from cnap_jax.envs import make_env
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.runs.episodes import evaluate_seeds
-from cnap_jax.runs.run_folder import eval_keys, train_keys
+from cnap_jax.runs.trained import eval_keys, train_keys
 from cnap_jax.training.loop import jit_train_seeds, make_train
 from cnap_jax.training.seeds import vmap_seeds
 from cnap_jax.training.transition_warmup import PretrainedTransition

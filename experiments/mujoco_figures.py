@@ -443,7 +443,7 @@ def frames(args: Args) -> None:
     rendering.select_gl_backend()  # Before mujoco is imported.
     from matplotlib.figure import Figure
 
-    from cnap_jax.runs.run_folder import load_run, record_seed_episode
+    from cnap_jax.runs.trained import load_run, record_seed_episode
 
     args.results_dir.mkdir(parents=True, exist_ok=True)
     for env in (env for figure in args.figures for env in FIGURES[figure] if not args.envs or env in args.envs):

@@ -10,7 +10,7 @@ import pytest
 
 from cnap_jax.cli import main
 from cnap_jax.config import ENVS, PRESETS, preset
-from cnap_jax.runs.run_folder import abstract_train_state, load_policy, load_run
+from cnap_jax.runs.trained import abstract_train_state, load_policy, load_run
 from cnap_jax.training import checkpoints
 from cnap_jax.training.checkpoints import (
     CheckpointError,

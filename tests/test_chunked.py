@@ -11,7 +11,7 @@ import tyro
 
 from cnap_jax.cli import TrainArgs, config_from_args
 from cnap_jax.config import PPOConfig, TrainConfig, preset
-from cnap_jax.runs.run_folder import train_keys
+from cnap_jax.runs.trained import train_keys
 from cnap_jax.runs.training_run import train_run
 from cnap_jax.training import chunked
 from cnap_jax.training.checkpoints import CheckpointSettings, restore_latest

@@ -9,7 +9,7 @@ import pytest
 
 from cnap_jax.agents.factory import make_agent
 from cnap_jax.config import ENVS, PRESETS, ConfigError, preset, validate
-from cnap_jax.runs.run_folder import train_keys
+from cnap_jax.runs.trained import train_keys
 from cnap_jax.training.checkpoints import config_from_json, config_to_json
 from tiny_runs import cnap_config
 

@@ -11,8 +11,8 @@ import tyro
 
 from cnap_jax.cli import TrainArgs, prepare_new_run
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
-from cnap_jax.runs.run_folder import abstract_train_state
 from cnap_jax.runs.run_lock import LOCK_FILE
+from cnap_jax.runs.trained import abstract_train_state
 from cnap_jax.runs.training_run import train_run
 from cnap_jax.training.checkpoints import config_to_json, restore_latest
 from cnap_jax.training.loop import Trainer, make_train

@@ -14,7 +14,7 @@ from cnap_jax.progress import phase
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries
 from cnap_jax.runs.folder import RunFolder
-from cnap_jax.runs.run_folder import eval_keys, train_keys
+from cnap_jax.runs.trained import eval_keys, train_keys
 from cnap_jax.training.checkpoints import Checkpoint, CheckpointSettings, RunCheckpointer
 from cnap_jax.training.chunked import ChunkCallbacks, ChunkProgress, NonFiniteError, train_in_chunks
 from cnap_jax.training.loop import Trainer

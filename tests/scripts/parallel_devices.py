@@ -14,7 +14,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from cnap_jax.cli import TrainArgs, config_from_args, main
-from cnap_jax.runs.run_folder import train_keys
+from cnap_jax.runs.trained import train_keys
 from cnap_jax.training.loop import make_train
 from cnap_jax.training.parallel import make_mesh, parallel_functions
 

@@ -8,7 +8,7 @@ import pytest
 from cnap_jax.agents import distributions
 from cnap_jax.agents.discretization import bins_to_actions
 from cnap_jax.runs.episodes import act
-from cnap_jax.runs.run_folder import load_policy
+from cnap_jax.runs.trained import load_policy
 from cnap_jax.training.normalization import normalize_observations
 
 

@@ -1,4 +1,4 @@
-"""Run folders: the seeds' keys, the shape of their train state, and loading a trained policy back.
+"""Trained runs: their seeds' keys, the shape of their train state, and loading a run folder's policy back.
 
 `load_policy(run_dir)` restores the newest good checkpoint of a run folder written by
 `python -m cnap_jax.train` and returns its policy as one jitted function:
