@@ -131,16 +131,19 @@ def run_name(env: str, agent: str) -> str:
 
 def train_command(args: Args, env: str, agent: str) -> list[str] | None:
     """The `cnap_jax.train` command line that starts or resumes a run; None when it is finished."""
+    from cnap_jax.runs.folder import RunFolder
+
     run_dir = args.runs_dir / run_name(env, agent)
-    if agent == LANES and (run_dir / "config.json").exists():
-        trained = tuple(json.loads((run_dir / "config.json").read_text())["agent"]["lane_samplers"])
+    folder = RunFolder(run_dir)
+    if agent == LANES and folder.config_path.exists():
+        trained = folder.read_config().agent.lane_samplers
         if trained != lane_samplers(args, env):
             raise SystemExit(f"error: {run_dir} trains the samplers {trained}, not {lane_samplers(args, env)}; "
                              "select those, or move the folder away.")
-    if (run_dir / "eval.json").exists():
+    if folder.is_evaluated():
         return None
     command = [sys.executable, "-m", "cnap_jax.train"]
-    if (run_dir / "checkpoints").exists():
+    if folder.checkpoints_path.exists():
         return command + ["--resume", str(run_dir)]
     # A run stopped before its first checkpoint left nothing to resume.
     shutil.rmtree(run_dir, ignore_errors=True)
@@ -239,14 +242,12 @@ class Curve:
     """Agents trained in the same run (their lanes share `wall_seconds`)."""
 
 
-def card_of_run(run_dir: Path, evaluation: dict) -> str:
-    """The devices that trained a run, in order ('A + B': resumed on another), from its processes.jsonl.
+def card_of_run(folder, evaluation: dict) -> str:
+    """The devices that trained a run (a `RunFolder`), in order ('A + B': resumed on another), from its processes.jsonl.
 
     Run folders from before that file have only eval.json's device, that of the evaluating process.
     """
-    from cnap_jax.runs.folder import RunFolder
-
-    processes = RunFolder(run_dir).read_processes()
+    processes = folder.read_processes()
     if not processes:
         return evaluation.get("device", "n/a")
     return " + ".join(dict.fromkeys(process["device"] for process in processes))
@@ -254,23 +255,22 @@ def card_of_run(run_dir: Path, evaluation: dict) -> str:
 
 def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     """The curves of one run folder by agent (each sampler of a lanes run); {} before its first logged update."""
-    from cnap_jax.training.checkpoints import config_from_json
-    from cnap_jax.training.metrics_log import read_metrics
+    from cnap_jax.runs.folder import RunFolder
 
-    run_dir = args.runs_dir / run_name(env, agent)
-    if not (run_dir / "metrics.csv").exists():
+    folder = RunFolder(args.runs_dir / run_name(env, agent))
+    if not folder.metrics_path.exists():
         return {}
-    metrics = read_metrics(run_dir)
+    metrics = folder.read_metrics()
     if not metrics["update"].size:
         return {}
     steps, returns = metrics["train/env_steps"][0], metrics["train/episode_return"]
-    evaluation = json.loads((run_dir / "eval.json").read_text()) if (run_dir / "eval.json").exists() else {}
+    evaluation = folder.read_eval()
     segments = args.runs_dir / f"{run_name(env, agent)}.segments.jsonl"
     wall = sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()) if segments.exists() else float("nan")
-    card = card_of_run(run_dir, evaluation)
+    card = card_of_run(folder, evaluation)
     if agent != LANES:
         return {agent: Curve(metrics["update"], steps, returns, evaluation, card, wall, 1)}
-    lanes = config_from_json(json.loads((run_dir / "config.json").read_text())).seeds_by_sampler()
+    lanes = folder.read_config().seeds_by_sampler()
     return {
         sampler: Curve(metrics["update"], steps, returns[seeds], evaluation.get("lanes", {}).get(sampler, {}), card, wall, len(lanes))
         for sampler, seeds in lanes.items()

@@ -43,7 +43,7 @@ import tyro
 from cnap_jax.config import preset
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.training.chunked import chunk_size
-from cnap_jax.training.metrics_log import TENSORBOARD_DIR, read_metrics
+from cnap_jax.training.metrics_log import TENSORBOARD_DIR
 
 EXPERIMENTS = Path(__file__).resolve().parent
 RESULTS = EXPERIMENTS / "results"
@@ -146,7 +146,7 @@ def unit_done(args: Args, env: str, agent: str, seed: int | None) -> bool:
     """Whether a unit has its result: a Brax seed's JSON, our run's evaluation."""
     if agent == "brax":
         return brax_result(args, env, seed).exists()
-    return (args.runs_dir / MUJOCO.run_name(env, agent) / "eval.json").exists()
+    return RunFolder(args.runs_dir / MUJOCO.run_name(env, agent)).is_evaluated()
 
 
 def unit_command(args: Args, env: str, agent: str, seed: int | None, not_after: float | None) -> list[str] | None:
@@ -349,31 +349,30 @@ def provenance_of(runs_dir: Path, name: str) -> tuple[str, list[str]]:
 
 def our_series(args: Args, env: str, agent: str) -> Series | None:
     """An agent's run folder as a Series; None before its first logged update."""
-    from cnap_jax.training.checkpoints import config_from_json
-
     run_dir = args.runs_dir / MUJOCO.run_name(env, agent)
-    if not (run_dir / "metrics.csv").exists():
+    folder = RunFolder(run_dir)
+    if not folder.metrics_path.exists():
         return None
-    metrics = read_metrics(run_dir)
+    metrics = folder.read_metrics()
     if not metrics["update"].size:
         return None
-    config = config_from_json(json.loads((run_dir / "config.json").read_text()))
+    config = folder.read_config()
     code, commands = provenance_of(args.runs_dir, MUJOCO.run_name(env, agent))
     fresh = next((command.split() for command in commands if "--checkpoint-every" in command), None)
     every = int(fresh[fresh.index("--checkpoint-every") + 1]) if fresh else args.checkpoint_every
     timeline, compile_seconds = training_timeline(run_dir, config.ppo.num_updates, config.ppo.batch_size, every)
     seconds = np.array([timeline.get(int(update), math.nan) for update in metrics["update"]]) / config.num_seeds
-    evaluation = json.loads((run_dir / "eval.json").read_text()) if (run_dir / "eval.json").exists() else {}
+    evaluation = folder.read_eval()
     final = np.array([last_scalar(run_dir / TENSORBOARD_DIR / f"seed_{seed}", "eval/sampled_return")
                       for seed in range(config.num_seeds)] if evaluation else [])
-    processes = RunFolder(run_dir).read_processes()
+    processes = folder.read_processes()
     segments = args.runs_dir / f"{MUJOCO.run_name(env, agent)}.segments.jsonl"
     return Series(
         steps=metrics["train/env_steps"][0], seconds=np.broadcast_to(seconds, metrics["train/episode_return"].shape),
         returns=metrics["train/episode_return"], final_evaluation=final,
         compile_seconds=compile_seconds,
         wall_seconds=sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()) if segments.exists() else math.nan,
-        card=MUJOCO.card_of_run(run_dir, evaluation), jax=" + ".join(dict.fromkeys(p["jax"] for p in processes)),
+        card=MUJOCO.card_of_run(folder, evaluation), jax=" + ".join(dict.fromkeys(p["jax"] for p in processes)),
         code=code, commands=commands,
     )
 

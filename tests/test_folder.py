@@ -30,10 +30,11 @@ def test_config_and_processes_read_back_as_written(tmp_path):
 @pytest.mark.parametrize("lanes", [{}, {"uniform": np.array([0, 1]), "reuse_policy": np.array([2, 3])}], ids=["one-run", "lanes"])
 def test_eval_json_summarizes_every_mode_and_lane(tmp_path, lanes):
     folder = RunFolder(tmp_path)
+    assert folder.read_eval() == {} and not folder.is_evaluated()
     returns = {"greedy": np.arange(8.0).reshape(4, 2), "sampled": np.ones((4, 2))}
     folder.write_eval(returns, lanes, train_seconds=1.5, resumed_at_update=4)
     evaluation = json.loads(folder.eval_path.read_text())
-    assert folder.is_evaluated()
+    assert folder.is_evaluated() and folder.read_eval() == evaluation
     assert list(evaluation) == ["greedy", "sampled", *(["lanes"] if lanes else []), "train_seconds", "resumed_at_update", "jax", "device"]
     assert evaluation["greedy"] == {"mean": 3.5, "std": pytest.approx(np.arange(8.0).std()), "std_over_seeds": pytest.approx(np.std([0.5, 2.5, 4.5, 6.5])), "episodes": 8}
     if lanes:

@@ -147,6 +147,10 @@ class RunFolder:
         }
         write_atomically(self.eval_path, json.dumps(evaluation, indent=2))
 
+    def read_eval(self) -> dict[str, Any]:
+        """eval.json as written by `write_eval`; {} while the run is unfinished."""
+        return json.loads(self.eval_path.read_text()) if self.is_evaluated() else {}
+
     def read_metrics(self) -> dict[str, np.ndarray]:
         """`metrics_log.read_metrics` of the folder: arrays `[S, U]` per metric, plus `update` `[U]`."""
         return read_metrics(self.path)
