@@ -6,6 +6,7 @@ import json
 import matplotlib.image
 import numpy as np
 
+from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import AgentConfig, TrainConfig
 from tiny_runs import write_run
 
@@ -94,3 +95,9 @@ def test_mujoco_train_gives_its_runs_a_shared_compilation_cache(tmp_path, monkey
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "own_cache"))
     script.train(args)
     assert environments[-1]["JAX_COMPILATION_CACHE_DIR"] == str(tmp_path / "own_cache")
+
+
+def test_the_figures_samplers_and_titles_are_the_registry_s(load_experiment):
+    script = load_experiment("mujoco_figures")
+    assert set(script.SAMPLERS) <= set(script.SAMPLER_TITLES) <= set(SAMPLERS)
+    assert set(script.agents_of("swimmer")) - {"ppo"} <= set(script.SAMPLER_TITLES)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import tensorboardX
 
+from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import preset
 from cnap_jax.training.checkpoints import config_to_json
 
@@ -144,3 +145,9 @@ def test_tiny_train_of_ours_and_brax_then_report(tmp_path):
     subprocess.run([sys.executable, str(script), "report", "--agents", "ppo", "brax", *common, "--results-dir", str(tmp_path / "results")], check=True)
     text = (tmp_path / "results" / "parallel_regime.md").read_text()
     assert "| humanoid | PPO (ours) | 2 | 1,280 |" in text and "| humanoid | Brax PPO | 2 | 1,280 |" in text
+
+
+def test_its_cnap_agents_are_samplers_of_the_registry(load_experiment):
+    script = load_experiment("parallel_regime")
+    assert set(script.CNAP_AGENTS) <= set(SAMPLERS)
+    assert set(script.AGENTS) == set(script.CNAP_AGENTS) | {"ppo", "brax"} == set(script.TITLES) == set(script.COLORS)
