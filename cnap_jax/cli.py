@@ -31,7 +31,7 @@ import jax
 import tyro
 
 from cnap_jax.agents.samplers import SAMPLERS
-from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset, validate
+from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
 from cnap_jax.runs.folder import RunFolder
@@ -44,6 +44,7 @@ from cnap_jax.training.loop import Trainer
 from cnap_jax.training.memory_estimate import check_fits
 from cnap_jax.training.parallel import check_divisible, initialize_distributed, make_mesh
 from cnap_jax.training.stopping import RESUME_COMMAND, TrainingStopped
+from cnap_jax.validation import validate
 
 DEFAULT_KEEP_CHECKPOINTS = 3
 PAPER_HUMANOID_CPU_NOTE = "humanoid's 1e6 steps: about 25 min on a shared 2-core CPU, 2 of them compiling, then the evaluation"

@@ -15,12 +15,13 @@ import pytest
 
 from cnap_jax import cli
 from cnap_jax.agents.cnap import CNAPNetwork, TreeSpec
-from cnap_jax.agents.samplers import SAMPLERS
-from cnap_jax.config import AgentConfig, ConfigError, TrainConfig, validate
+from cnap_jax.agents.samplers import SAMPLERS, tree_width
+from cnap_jax.config import AgentConfig, ConfigError, TrainConfig
 from cnap_jax.executors import SHIPPED_EXECUTORS, pretrain_command
 from cnap_jax.gnn_executor.imitation import GraphName, PretrainConfig
 from cnap_jax.gnn_executor.processor import MANIFEST_FILE, default_executor_root
 from cnap_jax.runs.curves import paper_label
+from cnap_jax.validation import validate
 
 
 def cnap_config(**agent_changes) -> TrainConfig:
@@ -55,7 +56,7 @@ def test_sampler_lanes_refuse_a_sampler_that_expands_every_action():
 
 @pytest.mark.parametrize("name", SAMPLERS)
 def test_tree_width_is_the_registered_k_rule(name):
-    width = AgentConfig(kind="cnap", sampler=name, num_bins=5, num_neighbours=7).tree_width(action_dim=2)
+    width = tree_width(AgentConfig(kind="cnap", sampler=name, num_bins=5, num_neighbours=7), action_dim=2)
     assert width == (25 if SAMPLERS[name].expands_every_action else 7)
 
 

@@ -8,7 +8,7 @@ import jax
 
 from cnap_jax.agents.cnap import CNAPAgent, CNAPNetwork, TreeSpec
 from cnap_jax.agents.networks import Agent, BaselineAgent
-from cnap_jax.agents.samplers import SAMPLERS
+from cnap_jax.agents.samplers import SAMPLERS, tree_width
 from cnap_jax.config import ConfigError, TrainConfig
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.processor import load_executor
@@ -30,7 +30,7 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
             embedding_size=agent.embedding_size,
             policy_init=agent.policy_head_init,
         )
-    width = agent.tree_width(action_dim)
+    width = tree_width(agent, action_dim)
     if SAMPLERS[agent.samplers[0]].expands_every_action and width > agent.expand_all_limit:
         raise ConfigError(
             f"agent.sampler {agent.samplers[0]} would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "

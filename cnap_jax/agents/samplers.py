@@ -26,6 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cnap_jax.config import AgentConfig
+
 Sampler = Callable[[jax.Array, dict, int, int, int], jax.Array]
 
 
@@ -169,3 +171,8 @@ SAMPLERS: dict[str, SamplerSpec] = {
     "uniform": SamplerSpec(uniform, "uniformly random bins"),
 }
 """Every neighbour sampler by name, in the order the help and error messages list them."""
+
+
+def tree_width(agent: AgentConfig, action_dim: int) -> int:
+    """K of `agent`'s tree: N^D for a sampler that expands every action (expand_all), else `num_neighbours`; sampler lanes share it."""
+    return SAMPLERS[agent.samplers[0]].tree_width(agent.num_neighbours, action_dim, agent.num_bins)

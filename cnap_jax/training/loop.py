@@ -26,13 +26,14 @@ from cnap_jax.agents import acting, distributions
 from cnap_jax.agents.cnap import CNAPAgent
 from cnap_jax.agents.factory import make_agent
 from cnap_jax.agents.networks import Agent, Params
-from cnap_jax.config import ConfigError, TrainConfig, seed_lanes, validate
+from cnap_jax.config import ConfigError, TrainConfig, seed_lanes
 from cnap_jax.envs import VectorEnv, make_env
 from cnap_jax.training.losses import compute_gae, ppo_loss
 from cnap_jax.training.normalization import RewardScaler, RunningMeanStd, normalize_observations
 from cnap_jax.training.records import Batch, Metrics, OptimizationState, RolloutStep, TrainState
 from cnap_jax.training.seeds import vmap_seeds
 from cnap_jax.training.transition_warmup import PRETRAINED_MODULES, PretrainedTransition, pretrain_transition
+from cnap_jax.validation import validate
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:

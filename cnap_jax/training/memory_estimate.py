@@ -15,6 +15,7 @@ import os
 
 import jax
 
+from cnap_jax.agents.samplers import tree_width
 from cnap_jax.config import ConfigError
 from cnap_jax.failures import format_bytes
 from cnap_jax.training.loop import Trainer
@@ -37,7 +38,7 @@ def minibatch_bytes(trainer: Trainer) -> int:
     config = trainer.config
     if config.agent.kind != "cnap":
         return 0
-    width = config.agent.tree_width(trainer.env.action_spec.dim)
+    width = tree_width(config.agent, trainer.env.action_spec.dim)
     nodes = sum(width**depth for depth in range(config.agent.gnn_steps + 1))
     per_node = config.agent.embedding_size + config.agent.transition_hidden_size
     return 2 * config.num_seeds * config.ppo.minibatch_size * nodes * per_node * BYTES_PER_VALUE

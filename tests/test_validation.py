@@ -1,0 +1,77 @@
+"""`validate`: a bad value stops with one sentence naming its field, before anything is compiled."""
+
+import dataclasses
+
+import jax
+import pytest
+
+from cnap_jax.agents.factory import make_agent
+from cnap_jax.config import ConfigError, preset
+from cnap_jax.validation import validate
+from tiny_runs import cnap_config
+
+
+def with_ppo(**changes):
+    config = preset("mountaincar")
+    return dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, **changes))
+
+
+@pytest.mark.parametrize(
+    "config, field",
+    [
+        (lambda: dataclasses.replace(preset("mountaincar"), agent=dataclasses.replace(preset("mountaincar").agent, num_bins=1)), "agent.num_bins"),
+        (lambda: with_ppo(learning_rate=-1e-3), "ppo.learning_rate"),
+        (lambda: with_ppo(num_minibatches=7), "ppo.num_minibatches"),
+        (lambda: with_ppo(num_minibatches=0), "ppo.num_minibatches"),
+        (lambda: with_ppo(total_steps=10), "ppo.total_steps"),
+        (lambda: with_ppo(gamma=1.5), "ppo.gamma"),
+        (lambda: dataclasses.replace(preset("mountaincar"), env="cartpole"), "env"),
+        (lambda: dataclasses.replace(preset("mountaincar"), num_seeds=0), "num_seeds"),
+    ],
+)
+def test_invalid_values_name_the_field(config, field):
+    with pytest.raises(ConfigError) as error:
+        validate(config())
+    message = str(error.value)
+    assert message.startswith(field + " ")
+    assert message.count(".") >= 1 and "\n" not in message
+
+
+@pytest.mark.parametrize("field, value", [("policy_head_init", "xavier"), ("planning", "half"), ("tree_precision", "bfloat16")])
+def test_bad_ablation_options_are_refused(field, value):
+    config = preset("mountaincar")
+    with pytest.raises(ConfigError, match=f"agent.{field}"):
+        validate(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="cnap", **{field: value})))
+
+
+def test_reduced_tree_precision_on_the_cpu_says_it_needs_a_gpu():
+    config = preset("mountaincar")
+    config = dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="cnap", tree_precision="BF16_BF16_F32"))
+    validate(config)
+    if jax.default_backend() != "cpu":
+        pytest.skip("the check is for CPUs")
+    with pytest.raises(ConfigError, match="needs a GPU"):
+        make_agent(config, action_dim=1)
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        (dict(lane_samplers=("manual_gaussian", "expand_all")), "other than expand_all"),
+        (dict(lane_samplers=("manual_gaussian",)), "at least two"),
+        (dict(kind="ppo", lane_samplers=("manual_gaussian", "uniform")), "cnap agent"),
+        (dict(lane_samplers=("manual_gaussian", "uniform", "reuse_policy")), "multiple of the 3"),
+        (dict(lane_samplers=("uniform", "uniform")), "must not repeat"),
+    ],
+)
+def test_bad_sampler_lanes_are_refused(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        validate(dataclasses.replace(cnap_config(**changes), num_seeds=2))
+
+
+def test_planning_ablations_need_the_cnap_agent():
+    config = cnap_config(planning="zeroed")
+    with pytest.raises(ConfigError, match="agent.planning"):
+        validate(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="ppo")))
+    with pytest.raises(ConfigError, match="agent.planning"):
+        validate(cnap_config(planning="off"))
