@@ -7,7 +7,8 @@ For the same env, batch and widths as `throughput.py` (default: humanoid, the `f
   `Trainer.run` program of one update, for PPO and for CNAP at each `--gnn-steps`;
 * parts: milliseconds of the jitted, vmapped pieces of one CNAP forward pass over the
   rollout's batch of observations (encoder + tree growth, executor rounds, heads), of the
-  whole forward pass, and of one minibatch gradient step, beside PPO's;
+  gradients through the first two, of the whole forward pass, and of one minibatch gradient
+  step, beside PPO's;
 * kernels: instructions of the optimized program of one minibatch step outside loops
   (fusions, library calls, copies), a proxy for the kernels it launches;
 * with `--flat-optimizer`, the same minibatch step with clipping and Adam on one flat vector
@@ -143,16 +144,32 @@ def profile_agent(trainer, args: Args) -> dict:
 
 
 def cnap_parts(agent, params, obs: jax.Array, keys: jax.Array, args: Args) -> dict[str, float]:
-    """Milliseconds of the forward pass's three parts over `obs [B, O]`."""
+    """Milliseconds of the forward pass's three parts over `obs [B, O]`, and of the first two's gradients.
+
+    The gradients are those the loss takes through each part: growing the tree, of the node
+    and edge latents it feeds the executor with respect to the parameters; executing it, of
+    the root's latent with respect to those latents (the processor is frozen).
+    """
     grow = jax.jit(jax.vmap(functools.partial(agent.network.apply, method=CNAPNetwork.grow_tree), in_axes=(None, 0, 0)))
     tree = grow(params, obs, keys)
     execute = jax.jit(jax.vmap(execute_tree, in_axes=(None, 0, 0)))
     root = execute(agent.processor_params, tree.node_latents, tree.edge_latents)
     read_out = jax.jit(jax.vmap(functools.partial(agent.network.apply, method=CNAPNetwork.read_out), in_axes=(None, 0, 0)))
+
+    def grown_latents(params):
+        grown = grow(params, obs, keys)
+        return sum(leaf.sum() for leaf in jax.tree.leaves((grown.node_latents, grown.edge_latents)))
+
+    def executed_root(node_latents, edge_latents):
+        return execute(agent.processor_params, node_latents, edge_latents).sum()
+
     return {
         "grow_tree_ms": median_milliseconds(grow, params, obs, keys, repeats=args.repeats),
+        "grow_tree_grad_ms": median_milliseconds(jax.jit(jax.grad(grown_latents)), params, repeats=args.repeats),
         "execute_tree_ms": median_milliseconds(execute, agent.processor_params, tree.node_latents, tree.edge_latents,
                                                repeats=args.repeats),
+        "execute_tree_grad_ms": median_milliseconds(jax.jit(jax.grad(executed_root, argnums=(0, 1))), tree.node_latents,
+                                                    tree.edge_latents, repeats=args.repeats),
         "read_out_ms": median_milliseconds(read_out, params, tree.embedding, root, repeats=args.repeats),
     }
 
