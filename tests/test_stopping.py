@@ -22,7 +22,7 @@ from tiny_runs import NUM_UPDATES, TINY_ARGS, assert_trees_equal, final_state, s
     ],
     ids=["SIGKILL", "SIGTERM", "SIGINT"],
 )
-def test_a_signal_then_resume_equals_uninterrupted_run(tmp_path, reference_run, signal_number, exit_code):
+def test_a_signal_then_resume_equals_uninterrupted_run(tmp_path, reference_run, capsys, signal_number, exit_code):
     reference = reference_run.run_dir
     run_dir = tmp_path / "run"
     log = (tmp_path / "killed.log").open("w")
@@ -48,12 +48,10 @@ def test_a_signal_then_resume_equals_uninterrupted_run(tmp_path, reference_run, 
         )
         assert not list((run_dir / "checkpoints").glob("*.orbax-checkpoint-tmp*")), "a half-written checkpoint"
 
-    resumed = subprocess.run(
-        [sys.executable, "-m", "cnap_jax.train", "--resume", str(run_dir)],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert resumed.returncode == 0, resumed.stderr
-    assert f"resuming {run_dir} from checkpoint {stopped_at} " in resumed.stdout
+    # Resumed in this process: a new process is what the signal tested, and this one has jax loaded.
+    capsys.readouterr()
+    assert main(["--resume", str(run_dir)]) == 0
+    assert f"resuming {run_dir} from checkpoint {stopped_at} " in capsys.readouterr().out
 
     assert_trees_equal(final_state(reference), final_state(run_dir))
     assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
