@@ -140,7 +140,10 @@ TABLES = {
         "The authors' settings (`preset('mountaincar', 'authors')`), 10 bins; their CNAP-B graph",
         [Variant("ppo", 10, policy_head_init="pytorch", preset="authors"),
          Variant("cnap_b", 10, policy_head_init="pytorch", graph="cartpole_tree", preset="authors"),
-         Variant("cnap_r", 10, policy_head_init="pytorch", preset="authors")],
+         Variant("cnap_r", 10, policy_head_init="pytorch", preset="authors"),
+         # The planning controls with those settings: their PPO baseline (with the TransE encoder), and the executor zeroed.
+         Variant("ppo_transe", 10, policy_head_init="pytorch", preset="authors"),
+         Variant("cnap_r", 10, planning="zeroed", policy_head_init="pytorch", preset="authors")],
     ),
     "3": ("Table 3: GNN steps, 10 bins", [Variant(a, 10, d) for a in ("cnap_b", "cnap_r") for d in (1, 2, 3)]),
     "5": ("Table 5: CNAP-R, many bins, 1 GNN step", [Variant("cnap_r", n) for n in (10, 50, 100)]),
@@ -162,6 +165,17 @@ PLANNING_COMPARISONS = [
      "does CNAP-R's executor output help under PyTorch's init?"),
     (Variant("cnap_r", 10, policy_head_init="pytorch"), Variant("ppo_transe", 10, policy_head_init="pytorch"),
      "CNAP-R against the baseline with its encoder, PyTorch's init"),
+    (Variant("cnap_b", 10, policy_head_init="pytorch", graph="cartpole_tree", preset="authors"),
+     Variant("ppo", 10, policy_head_init="pytorch", preset="authors"), "CNAP-B (their tree) against bare PPO, the authors' settings"),
+    (Variant("cnap_b", 10, policy_head_init="pytorch", graph="cartpole_tree", preset="authors"),
+     Variant("ppo_transe", 10, policy_head_init="pytorch", preset="authors"),
+     "CNAP-B (their tree) against the baseline with its encoder (their PPO baseline), the authors' settings"),
+    (Variant("cnap_b", 10, policy_head_init="pytorch", graph="cartpole_tree", preset="authors"),
+     Variant("cnap_r", 10, planning="zeroed", policy_head_init="pytorch", preset="authors"),
+     "does CNAP-B's executor output help, the authors' settings?"),
+    (Variant("cnap_r", 10, policy_head_init="pytorch", preset="authors"),
+     Variant("ppo_transe", 10, policy_head_init="pytorch", preset="authors"),
+     "CNAP-R against the baseline with its encoder, the authors' settings"),
 ]
 
 
