@@ -127,9 +127,12 @@ class VectorEnv:
         if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
             key = jax.random.key_data(key)
         env_keys, reset_keys = _split_each(jax.random.split(key, self.num_envs))
-        inner, obs = self._reset_each(reset_keys)
         carried_keys, next_keys = _split_each(env_keys)
-        next_inner, next_obs = self._reset_each(next_keys)
+        # One batch of 2B resets rather than two of B: the core's reset (MJX's forward pass) is
+        # then in the program once, which halves its compilation.
+        both = self._reset_each(jnp.concatenate([reset_keys, next_keys]))
+        inner, obs = jax.tree.map(lambda leaf: leaf[: self.num_envs], both)
+        next_inner, next_obs = jax.tree.map(lambda leaf: leaf[self.num_envs :], both)
         zeros = jnp.zeros(self.num_envs, jnp.float32)
         no = jnp.zeros(self.num_envs, bool)
         no_steps = jnp.zeros(self.num_envs, jnp.int32)
