@@ -43,6 +43,24 @@ def pytest_unconfigure(config):
         shutil.rmtree(own, ignore_errors=True)
 
 
+SHARED_RUNS = ("reference_run", "tiny_mountaincar_run")
+"""Session fixtures that train: the modules that use one run in the same worker, which trains it once."""
+
+
+def pytest_collection_modifyitems(config, items):
+    """Groups the tests for pytest-xdist's `--dist loadgroup` (pyproject.toml): a whole module per
+    worker, as `loadfile` would, but every module that uses one of `SHARED_RUNS` with the others
+    that use it."""
+    modules: dict[str, list] = {}
+    for item in items:
+        modules.setdefault(item.nodeid.split("::")[0], []).append(item)
+    for module, module_items in modules.items():
+        used = {name for item in module_items for name in getattr(item, "fixturenames", ())}
+        group = next((name for name in SHARED_RUNS if name in used), module)
+        for item in module_items:
+            item.add_marker(pytest.mark.xdist_group(group))
+
+
 @pytest.fixture(scope="session")
 def reference_run(tmp_path_factory) -> ReferenceRun:
     """The tiny MountainCar run of the training CLI (`tiny_runs.TINY_ARGS`), trained once per test process.
