@@ -127,19 +127,16 @@ def profile_agent(trainer, args: Args) -> dict:
     forward = jax.jit(functools.partial(acting.batched_apply, agent))
     result = {"forward_ms": median_milliseconds(forward, params, rollout_obs, rollout_keys, repeats=args.repeats)}
     optimizers = {"": trainer.optimizer} | ({"_flat": optax.flatten(trainer.optimizer)} if args.flat_optimizer else {})
-    steps = {}
     for suffix, optimizer in optimizers.items():
         step = jax.jit(functools.partial(minibatch_step, agent=agent, optimizer=optimizer, config=config))
         optimization = OptimizationState(params=params, opt_state=optimizer.init(params), key=jax.random.PRNGKey(2))
-        steps[suffix] = step, optimization
         result[f"minibatch_step{suffix}_ms"] = median_milliseconds(step, optimization, batch, repeats=args.repeats)
         result[f"minibatch_step{suffix}_instructions"] = launched_instructions(step.lower(optimization, batch).compile().as_text())
-    if config.agent.kind == "cnap":
-        result.update(cnap_parts(agent, params, rollout_obs, rollout_keys, args))
-        if args.trace_dir:
-            step, optimization = steps[""]
+        if suffix == "" and args.trace_dir and config.agent.kind == "cnap":
             with jax.profiler.trace(args.trace_dir):
                 jax.block_until_ready(step(optimization, batch))
+    if config.agent.kind == "cnap":
+        result.update(cnap_parts(agent, params, rollout_obs, rollout_keys, args))
     return result
 
 

@@ -43,16 +43,21 @@ __all__ = [
 _MUJOCO_ENVS_NAMES = ("FAST_HUMANOID_SOLVER", "brax_core", "swimmer_core")
 
 
+def _from_mujoco_envs(name: str) -> Any:
+    """`mujoco_envs.<name>`, importing MuJoCo, MJX and brax on first use."""
+    return getattr(importlib.import_module("cnap_jax.envs.mujoco_envs"), name)
+
+
 def __getattr__(name: str) -> Any:
     """`envs.brax_core`, `envs.swimmer_core` and `envs.FAST_HUMANOID_SOLVER`, from `mujoco_envs` on first use."""
     if name in _MUJOCO_ENVS_NAMES:
-        return getattr(importlib.import_module("cnap_jax.envs.mujoco_envs"), name)
+        return _from_mujoco_envs(name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _mujoco_builder(builder: str, *args: Any) -> Callable[[], EnvCore]:
     """`mujoco_envs.<builder>(*args)`, importing `mujoco_envs` only when it builds."""
-    return lambda: getattr(importlib.import_module("cnap_jax.envs.mujoco_envs"), builder)(*args)
+    return lambda: _from_mujoco_envs(builder)(*args)
 
 
 # Builders run only in make_env: loading a model costs about a second, compiling it far more.
