@@ -156,19 +156,24 @@ def test_transition_loss_falls_on_known_dynamics(processor):
 def test_zeroed_executor_output_keeps_cnap_s_parameters_and_the_heads_read_z_and_zeros():
     trainer, zeroed = make_train(cnap_config("expand_all")), make_train(cnap_config("expand_all", planning="zeroed"))
     key, obs = jax.random.PRNGKey(2), jnp.array([0.3, -0.01])
-    params = trainer.agent.init(key, 2)
-    chex.assert_trees_all_equal(params, zeroed.agent.init(key, 2))
-    output = zeroed.agent.apply(params, obs, key)
-    z = trainer.agent.network.apply(params, obs, method=lambda module, o: module.encoder(o))
-    logits, value = trainer.agent.network.apply(params, jnp.concatenate([z, jnp.zeros_like(z)]), method=lambda module, f: module.heads(f))
+    params = jax.jit(trainer.agent.init, static_argnums=1)(key, 2)
+    chex.assert_trees_all_equal(params, jax.jit(zeroed.agent.init, static_argnums=1)(key, 2))
+
+    @jax.jit  # One program: op by op, CNAP takes seconds to dispatch.
+    def outputs(params):
+        z = trainer.agent.network.apply(params, obs, method=lambda module, o: module.encoder(o))
+        on_z_and_zeros = trainer.agent.network.apply(params, jnp.concatenate([z, jnp.zeros_like(z)]), method=lambda module, f: module.heads(f))
+        return zeroed.agent.apply(params, obs, key), on_z_and_zeros, trainer.agent.apply(params, obs, key)
+
+    output, (logits, value), planned = outputs(params)
     np.testing.assert_allclose(output.logits, logits, rtol=1e-6)
     np.testing.assert_allclose(output.value, value, rtol=1e-6)
-    assert not np.allclose(trainer.agent.apply(params, obs, key).logits, output.logits)
+    assert not np.allclose(planned.logits, output.logits)
 
 
 def test_planning_none_is_the_baseline_on_z_with_the_transe_loss_and_pretraining():
     trainer = make_train(cnap_config("expand_all", planning="none", pretrain_episodes=3, pretrain_epochs=1, pretrain_minibatch_size=4))
-    params = trainer.agent.init(jax.random.PRNGKey(0), 2)
+    params = jax.eval_shape(functools.partial(trainer.agent.init, observation_size=2), jax.random.PRNGKey(0))
     assert set(params["params"]) == {"encoder", "transition", "heads"}
     assert params["params"]["heads"]["policy"]["kernel"].shape == (8, 5)
     state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0))

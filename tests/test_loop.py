@@ -108,15 +108,20 @@ def test_bootstrap_values_are_the_values_of_the_reached_states(kind):
         agent = dataclasses.replace(config.agent, kind="cnap", sampler="expand_all", transition_hidden_size=8)
         config = dataclasses.replace(config, agent=agent)
     trainer = make_train(config)
-    state = trainer.init(jax.random.PRNGKey(1))
     step = functools.partial(rollout_step, agent=trainer.agent, env=trainer.env, config=trainer.config)
-    after, transitions = jax.lax.scan(step, state, None, 13)
-    next_values = bootstrap_values(
-        after, transitions, jax.random.PRNGKey(2), agent=trainer.agent, env=trainer.env, config=trainer.config
-    )
-    keys = jax.random.split(jax.random.PRNGKey(3), 13 * 4).reshape(13, 4, -1)
     apply = jax.vmap(jax.vmap(trainer.agent.apply, in_axes=(None, 0, 0)), in_axes=(None, 0, 0))
-    direct = apply(state.params, transitions.next_obs, keys).value
+
+    @jax.jit  # One program: op by op, CNAP's steps take seconds to dispatch.
+    def rollout_and_values(key):
+        state = trainer.init(key)
+        after, transitions = jax.lax.scan(step, state, None, 13)
+        next_values = bootstrap_values(
+            after, transitions, jax.random.PRNGKey(2), agent=trainer.agent, env=trainer.env, config=trainer.config
+        )
+        keys = jax.random.split(jax.random.PRNGKey(3), 13 * 4).reshape(13, 4, -1)
+        return transitions, next_values, apply(state.params, transitions.next_obs, keys).value
+
+    transitions, next_values, direct = rollout_and_values(jax.random.PRNGKey(1))
     truncated = np.asarray(transitions.done & ~transitions.terminated)
     assert (truncated.sum(axis=0) == 2).all() and not truncated[-1].any()
     reached = ~np.asarray(transitions.terminated)
@@ -142,9 +147,10 @@ def test_baseline_learns_to_save_action_cost_on_mountaincar():
 
 def test_ppo_ratio_is_one_at_first_minibatch_and_executor_is_frozen():
     trainer = make_train(cnap_config("learned_sampling", gnn_steps=2))
-    assert "processor" not in trainer.agent.init(jax.random.PRNGKey(0), 2)["params"]
+    params_shape = jax.eval_shape(functools.partial(trainer.agent.init, observation_size=2), jax.random.PRNGKey(0))
+    assert "processor" not in params_shape["params"]
     frozen_before = jax.tree.map(np.array, trainer.agent.processor_params)
-    state = trainer.init(jax.random.PRNGKey(3))
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(3))  # Compiled: op by op, a CNAP state takes ~10 s to build.
     iteration = jax.jit(
         functools.partial(
             train_iteration, agent=trainer.agent, env=trainer.env, optimizer=trainer.optimizer, config=trainer.config

@@ -11,7 +11,7 @@ from tiny_runs import cnap_config
 
 def test_transition_pretraining_runs_in_init():
     trainer = make_train(cnap_config("expand_all", pretrain_episodes=3, pretrain_epochs=2, pretrain_minibatch_size=4))
-    fresh = trainer.agent.init(jax.random.split(jax.random.PRNGKey(0), 4)[0], 2)
+    fresh = jax.jit(trainer.agent.init, static_argnums=1)(jax.random.split(jax.random.PRNGKey(0), 4)[0], 2)
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     assert not np.allclose(state.params["params"]["transition"]["Dense_0"]["kernel"], fresh["params"]["transition"]["Dense_0"]["kernel"])
     assert np.asarray(state.obs_stats.count) > 3 * 6
