@@ -47,18 +47,33 @@ SHARED_RUNS = ("reference_run", "tiny_mountaincar_run")
 """Session fixtures that train: the modules that use one run in the same worker, which trains it once."""
 
 
+LONGEST_FIRST = (
+    "tiny_mountaincar_run", "reference_run", "tests/test_cnap.py", "tests/test_mujoco_envs.py", "tests/test_parallel.py",
+    "tests/test_notebooks.py", "tests/test_reference_params.py", "tests/test_chunked.py", "tests/test_pretrain.py",
+)
+"""The groups that take longest, longest first (about 110 s down to 35 s each on a 2-core CPU): handed
+out first, so that neither worker starts a long group as the other finishes. The order changes
+only the suite's wall time."""
+
+
 def pytest_collection_modifyitems(config, items):
     """Groups the tests for pytest-xdist's `--dist loadgroup` (pyproject.toml): a whole module per
     worker, as `loadfile` would, but every module that uses one of `SHARED_RUNS` with the others
-    that use it."""
+    that use it; the groups of `LONGEST_FIRST` come first (pyproject's `--no-loadscope-reorder`
+    keeps this order)."""
     modules: dict[str, list] = {}
     for item in items:
         modules.setdefault(item.nodeid.split("::")[0], []).append(item)
+    groups: dict[str, list] = {}
     for module, module_items in modules.items():
         used = {name for item in module_items for name in getattr(item, "fixturenames", ())}
         group = next((name for name in SHARED_RUNS if name in used), module)
         for item in module_items:
             item.add_marker(pytest.mark.xdist_group(group))
+        groups.setdefault(group, []).extend(module_items)
+    rank = {group: index for index, group in enumerate(LONGEST_FIRST)}
+    ordered = sorted(groups, key=lambda group: rank.get(group, len(rank)))
+    items[:] = [item for group in ordered for item in groups[group]]
 
 
 @pytest.fixture(scope="session")
