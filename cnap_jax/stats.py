@@ -111,3 +111,17 @@ def success_rate(successes: int, trials: int) -> Estimate:
     low, high = (centre - spread) / scale, (centre + spread) / scale
     # At 0 or all successes one end is the rate itself, up to rounding.
     return Estimate(rate, 0.0 if successes == 0 else low, 1.0 if successes == trials else high)
+
+
+def success_rate_difference(successes_x: int, trials_x: int, successes_y: int, trials_y: int) -> Estimate:
+    """The difference of two success rates, X's minus Y's, with Newcombe's hybrid score interval.
+
+    Built from each rate's Wilson interval (Newcombe, 1998, method 10), so that it keeps its
+    coverage where a rate is 0 or 1, as solved-seed rates often are, and where a Wald interval
+    of the difference would shrink to a point.
+    """
+    x, y = success_rate(successes_x, trials_x), success_rate(successes_y, trials_y)
+    difference = x.value - y.value
+    below = math.hypot(x.value - x.low, y.high - y.value)
+    above = math.hypot(x.high - x.value, y.value - y.low)
+    return Estimate(difference, difference - below, difference + above)

@@ -333,9 +333,14 @@ def run_measure(args: Measure) -> None:
             # Re-read the store: another process may have added rows meanwhile.
             rows = {**load_store(args.results_dir)[1], variant.key: row}
             store.write_text(json.dumps({"settings": settings, "rows": {k: dataclasses.asdict(v) for k, v in rows.items()}}, indent=1))
-            solved = int((np.asarray(row.seed_means) > 0).sum())
+            solved = solved_seeds(row.seed_means)
             print(f"{variant.key}: {row.mean:.2f} +- {row.std:.2f}, {solved}/{args.seeds} seeds solved, {row.seconds:.0f} s", flush=True)
     print(f"done in {time.perf_counter() - start:.0f} s; {len(rows)} rows in {store}")
+
+
+def solved_seeds(seed_means) -> int:
+    """How many seeds solved the task: a positive mean return, where the goal's +100 outweighs the action cost."""
+    return int((np.asarray(seed_means) > 0).sum())
 
 
 def authors_reading(row: Row) -> np.ndarray:
@@ -357,6 +362,12 @@ def write_report(args: Report) -> None:
         if variant.key not in rows or against.key not in rows:
             return "n/a"
         return stats.probability_of_improvement(seeds[variant.key], seeds[against.key]).text()
+
+    def solved_difference(variant: Variant, against: Variant) -> str:
+        if variant.key not in rows or against.key not in rows:
+            return "n/a"
+        x, y = seeds[variant.key], seeds[against.key]
+        return stats.success_rate_difference(solved_seeds(x), len(x), solved_seeds(y), len(y)).text()
 
     lines = [
         "# MountainCarContinuous-v0: ours beside the paper's", "",
@@ -393,7 +404,7 @@ def write_report(args: Report) -> None:
                 lines.append(f"{start} not run | | | | {paper_text} | | | | |")
                 continue
             score = seeds[variant.key]
-            solved = int((score > 0).sum())
+            solved = solved_seeds(score)
             rate = stats.success_rate(solved, len(score))
             better = "" if variant.agent == "ppo" else improvement(variant, variant.ppo_reference)
             reading = stats.mean(authors_reading(row)).text() if row.training_rollout_means else "not kept"
@@ -409,11 +420,18 @@ def write_report(args: Report) -> None:
         lines.append("")
     if unmeasured:
         lines += [f"Not measured in this store: {', '.join(TABLES[name][0].split(':')[0] for name in unmeasured)}.", ""]
+    every_seed = np.concatenate(list(seeds.values()))
     lines += ["## Is it the planning? Probabilities of improvement, 10 bins", "",
-              "| row | against | question | P(row > against) [95% CI] |", "|---|---|---|---|"]
+              "'Solved, row - against': the difference of the two rows' solved-seed rates, with Newcombe's hybrid score "
+              f"interval (built from the two Wilson intervals). Read both columns: scores are bimodal (over all rows, the "
+              f"solved seeds' median is {np.median(every_seed[every_seed > 0]):+.1f}, the others' "
+              f"{np.median(every_seed[every_seed <= 0]):+.1f}), and P(row > against) weighs a pair of unsolved seeds, "
+              "one a fraction of a point above the other, as much as a solved seed against an unsolved one.", "",
+              "| row | against | question | P(row > against) [95% CI] | solved, row - against [95% CI] |", "|---|---|---|---|---|"]
     for variant, against, question in PLANNING_COMPARISONS:
         name = lambda v: f"{v.label}" + (f" ({v.changes})" if v.changes else "")  # noqa: E731
-        lines.append(f"| {name(variant)} | {name(against)} | {question} | {improvement(variant, against)} |")
+        lines.append(f"| {name(variant)} | {name(against)} | {question} | {improvement(variant, against)} "
+                     f"| {solved_difference(variant, against)} |")
     lines.append("")
     (args.results_dir / "mountaincar.md").write_text("\n".join(lines))
     with (args.results_dir / "mountaincar_per_seed.csv").open("w", newline="") as file:

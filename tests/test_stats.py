@@ -33,6 +33,19 @@ def test_success_rate_is_wilsons_interval():
     assert stats.success_rate(50, 50).high == 1.0
 
 
+@pytest.mark.parametrize("x, y, expected", [
+    ((56, 70), (48, 80), (0.0524, 0.3339)),
+    ((9, 10), (3, 10), (0.1705, 0.8090)),
+    ((0, 10), (0, 20), (-0.1611, 0.2775)),
+    ((10, 10), (0, 20), (0.6791, 1.0)),
+])
+def test_success_rate_difference_is_newcombes_hybrid_score_interval(x, y, expected):
+    """Four of the worked examples of Newcombe (1998) for method 10, to his four decimals."""
+    difference = stats.success_rate_difference(*x, *y)
+    assert difference.value == pytest.approx(x[0] / x[1] - y[0] / y[1])
+    assert (difference.low, difference.high) == pytest.approx(expected, abs=1e-4)
+
+
 def test_bad_shapes_are_refused_with_a_sentence():
     with pytest.raises(ValueError, match="at least two runs"):
         stats.mean(np.array([1.0]))
