@@ -176,6 +176,9 @@ PLANNING_COMPARISONS = [
     (Variant("cnap_r", 10, policy_head_init="pytorch", preset="authors"),
      Variant("ppo_transe", 10, policy_head_init="pytorch", preset="authors"),
      "CNAP-R against the baseline with its encoder, the authors' settings"),
+    (Variant("cnap_r", 10, policy_head_init="pytorch", preset="authors"),
+     Variant("cnap_r", 10, planning="zeroed", policy_head_init="pytorch", preset="authors"),
+     "does CNAP-R's executor output help, the authors' settings?"),
 ]
 
 
