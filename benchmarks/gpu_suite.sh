@@ -35,7 +35,8 @@ bench() {  # bench NAME SECONDS ARGS...: a throughput.py run whose JSON joins re
 # on shorter rollouts (K^d leaves per state). part4: the paper's regime on humanoid as the
 # figures train it: 5 seeds of one sampler, the four samplers x 5 seeds as lanes of one
 # program, 20 seeds of one sampler (results in lanes.jsonl). speed: the issue-27 goals' rates,
-# PPO beside CNAP d = 1 and d = 2 with the tree's matmuls at the platform's default and in bf16.
+# PPO beside CNAP d = 1 and d = 2 with the tree's matmuls at the platform's default and in bf16. flat: PPO and
+# CNAP d = 1, 2 with the optimizer leaf by leaf and on one flat vector (`ppo.flat_optimizer`).
 part=${1:-all}
 if [ "$part" = all ] || [ "$part" = part1 ]; then
   bench ppo 200 --skip-brax --updates 3
@@ -64,5 +65,12 @@ if [ "$part" = speed ]; then
   bench cnap_d1_bf16 120 --agent cnap --executor "$EXECUTOR" --skip-brax --skip-physics --updates 3 --tree-precision BF16_BF16_F32
   bench cnap_d2 120 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --skip-brax --skip-physics --updates 1
   bench cnap_d2_bf16 120 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --skip-brax --skip-physics --updates 1 --tree-precision BF16_BF16_F32
+fi
+if [ "$part" = flat ]; then
+  for flat in "" --flat-optimizer; do
+    bench "ppo${flat:+_flat}" 150 --skip-brax --skip-physics --updates 3 $flat
+    bench "cnap_d1${flat:+_flat}" 120 --agent cnap --executor "$EXECUTOR" --skip-brax --skip-physics --updates 3 $flat
+    bench "cnap_d2${flat:+_flat}" 120 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --skip-brax --skip-physics --updates 1 $flat
+  done
 fi
 cat "$OUT/results.jsonl" "$OUT/lanes.jsonl" >> "$OUT/suite.log" 2>/dev/null

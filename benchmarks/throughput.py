@@ -58,6 +58,8 @@ class Args:
     """CNAP: d."""
     tree_precision: str = "default"
     """CNAP: matmul algorithm of the tree (`agent.tree_precision`)."""
+    flat_optimizer: bool = False
+    """Clip and Adam on one flat parameter vector (`ppo.flat_optimizer`)."""
     skip_brax: bool = False
     """Measure only cnap_jax and the physics."""
     skip_physics: bool = False
@@ -109,7 +111,7 @@ def vector_env_steps_per_second(env_name: str, num_envs: int, steps: int) -> flo
 def benchmark_config(
     env: str, agent: str, sampler: str, num_envs: int, unroll_length: int, num_epochs: int, num_minibatches: int,
     updates: int, executor: str = "erdos_renyi", neighbours: int = 10, gnn_steps: int = 1, num_seeds: int = 1,
-    tree_precision: str = "default",
+    tree_precision: str = "default", flat_optimizer: bool = False,
 ) -> TrainConfig:
     """The benchmarked training: `updates` PPO iterations, N = 11 bins, 3 x 64-wide networks."""
     ppo = PPOConfig(
@@ -118,6 +120,7 @@ def benchmark_config(
         unroll_length=unroll_length,
         num_epochs=num_epochs,
         num_minibatches=num_minibatches,
+        flat_optimizer=flat_optimizer,
     )
     agent_config = AgentConfig(
         kind=agent, num_bins=11, hidden_size=64, embedding_size=64, sampler=sampler, executor=executor,
@@ -130,6 +133,7 @@ def cnap_jax_steps_per_second(args: Args) -> float:
     config = benchmark_config(
         args.env, args.agent, args.sampler, args.num_envs, args.unroll_length, args.num_epochs, args.num_minibatches,
         args.updates, args.executor, args.neighbours, args.gnn_steps, tree_precision=args.tree_precision,
+        flat_optimizer=args.flat_optimizer,
     )
     ppo = config.ppo
     trainer = make_train(config)

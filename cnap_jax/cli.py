@@ -129,6 +129,8 @@ class TrainArgs:
     """CNAP: what the heads read beside z: executor (CNAP), zeroed (zeros: the planning ablation) or none (no tree: PPO with CNAP's TransE encoder); default: executor."""
     policy_head_init: str | None = None
     """Policy-head init: orthogonal (gain 0.01) or pytorch (torch.nn.Linear's default, as the authors' code); default: the preset's."""
+    flat_optimizer: bool = False
+    """Clip and Adam on one flat vector of all parameters, not leaf by leaf: faster on a GPU (benchmarks/RESULTS.md), rounding differently."""
     eval_episodes: int | None = None
     """Evaluation episodes per seed; default: 100 (when resuming: the run's)."""
     out: Path = Path("runs")
@@ -168,6 +170,7 @@ def config_from_args(args: TrainArgs) -> TrainConfig:
         "unroll_length": args.unroll_length,
         "num_epochs": args.epochs,
         "num_minibatches": args.minibatches,
+        "flat_optimizer": args.flat_optimizer or None,
     }
     agent_overrides = {
         "kind": args.agent,

@@ -58,6 +58,8 @@ class PPOConfig:
     """Weight of the entropy bonus."""
     max_grad_norm: float = 0.5
     """Global gradient-norm clip."""
+    flat_optimizer: bool = False
+    """Clip and Adam on one flat vector of all parameters (`optax.flatten`), not leaf by leaf: faster on a GPU, but it sums the global norm in another order, so it rounds differently."""
     normalize_advantages: bool = True
     """Standardize advantages within each minibatch."""
 

@@ -10,7 +10,15 @@ import pytest
 
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import MUJOCO_ENVS, ConfigError, preset
-from cnap_jax.training.loop import bootstrap_values, jit_train_seeds, make_batch, make_train, rollout_step, train_iteration
+from cnap_jax.training.loop import (
+    bootstrap_values,
+    jit_train_seeds,
+    make_batch,
+    make_optimizer,
+    make_train,
+    rollout_step,
+    train_iteration,
+)
 from tiny_runs import cnap_config, tiny_config, train_two_seeds
 
 
@@ -166,6 +174,31 @@ def test_ppo_ratio_is_one_at_first_minibatch_and_executor_is_frozen():
     assert all(jax.tree.leaves(changed["params"]["transition"]))
     for name in ("loss/transition_pos", "loss/transition_neg", "train/sampler_distinct_fraction"):
         assert np.isfinite(metrics[name]), name
+
+
+def test_the_flat_optimizer_keeps_one_vector_and_steps_as_the_per_leaf_one():
+    config = tiny_config()
+    flat_config = dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, flat_optimizer=True))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    params = {"dense": {"kernel": jax.random.normal(keys[0], (5, 3)), "bias": jnp.zeros(3)}, "scale": jnp.ones(())}
+    per_leaf, flat = make_optimizer(config), make_optimizer(flat_config)
+    states = {"per_leaf": (params, per_leaf.init(params)), "flat": (params, flat.init(params))}
+    # One flat Adam moment of all 19 parameters, where the per-leaf optimizer keeps one per leaf.
+    assert {leaf.shape for leaf in jax.tree.leaves(states["flat"][1]) if leaf.ndim} == {(19,)}
+    for key in keys[1:]:
+        # Gradients well above ppo.max_grad_norm (0.5), so the clip acts on every step.
+        param_leaves = jax.tree.leaves(params)
+        leaf_keys = jax.random.split(key, len(param_leaves))
+        grads = jax.tree.unflatten(
+            jax.tree.structure(params), [10 * jax.random.normal(k, leaf.shape) for k, leaf in zip(leaf_keys, param_leaves)]
+        )
+        for name, optimizer in (("per_leaf", per_leaf), ("flat", flat)):
+            leaves, opt_state = states[name]
+            updates, opt_state = optimizer.update(grads, opt_state, leaves)
+            states[name] = (jax.tree.map(jnp.add, leaves, updates), opt_state)
+    for a, b in zip(jax.tree.leaves(states["per_leaf"][0]), jax.tree.leaves(states["flat"][0])):
+        np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(states["per_leaf"][0]), jax.tree.leaves(params)))
 
 
 # Each train compiles ~15 s. By default, test_reference_params.py trains expand-all CNAP,

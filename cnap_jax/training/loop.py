@@ -37,16 +37,17 @@ from cnap_jax.validation import validate
 
 
 def make_optimizer(config: TrainConfig) -> optax.GradientTransformation:
-    """Adam with global-norm clipping and, optionally, a linear decay to zero."""
+    """Adam with global-norm clipping and, optionally, a linear decay to zero, on one flat vector if asked."""
     ppo = config.ppo
     learning_rate: Any = ppo.learning_rate
     if ppo.anneal_learning_rate:
         gradient_steps = ppo.num_updates * ppo.num_epochs * ppo.num_minibatches
         learning_rate = optax.linear_schedule(ppo.learning_rate, 0.0, gradient_steps)
-    return optax.chain(
+    optimizer = optax.chain(
         optax.clip_by_global_norm(ppo.max_grad_norm),
         optax.adam(learning_rate, eps=ppo.adam_eps),
     )
+    return optax.flatten(optimizer) if ppo.flat_optimizer else optimizer
 
 
 def rollout_step(
