@@ -67,9 +67,12 @@ if [ "$part" = speed ]; then
   bench cnap_d2_bf16 120 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --skip-brax --skip-physics --updates 1 --tree-precision BF16_BF16_F32
 fi
 if [ "$part" = flat ]; then
+  # Each agent's pair one after the other, so that a call cut short keeps whole pairs.
+  for flat in "" --flat-optimizer; do bench "ppo${flat:+_flat}" 150 --skip-brax --skip-physics --updates 3 $flat; done
   for flat in "" --flat-optimizer; do
-    bench "ppo${flat:+_flat}" 150 --skip-brax --skip-physics --updates 3 $flat
     bench "cnap_d1${flat:+_flat}" 120 --agent cnap --executor "$EXECUTOR" --skip-brax --skip-physics --updates 3 $flat
+  done
+  for flat in "" --flat-optimizer; do
     bench "cnap_d2${flat:+_flat}" 120 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --skip-brax --skip-physics --updates 1 $flat
   done
 fi
