@@ -12,8 +12,8 @@ For the same env, batch and widths as `throughput.py` (default: humanoid, the `f
 * kernels: instructions of the optimized program of one minibatch step outside loops
   (fusions, library calls, copies), a proxy for the kernels it launches;
 * with `--flat-optimizer`, the same minibatch step with clipping and Adam on one flat vector
-  of all parameters (`optax.flatten`) instead of leaf by leaf: a lever on the number of
-  kernels that the library does not use (it changes the global norm's summation order).
+  of all parameters (`ppo.flat_optimizer`, off by default: it changes the global norm's
+  summation order) instead of leaf by leaf.
 
   python benchmarks/cnap_profile.py --json-out profile.json [--trace-dir DIR]
 """
@@ -30,13 +30,12 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import tyro
 from throughput import benchmark_config
 
 from cnap_jax.agents import acting
 from cnap_jax.agents.cnap import CNAPNetwork, execute_tree
-from cnap_jax.training.loop import make_train, minibatch_step
+from cnap_jax.training.loop import make_optimizer, make_train, minibatch_step
 from cnap_jax.training.records import Batch, OptimizationState
 
 # Instructions that move no data or only name a buffer: they launch nothing.
@@ -64,7 +63,7 @@ class Args:
     tree_precisions: tuple[str, ...] = ("default",)
     """CNAP: matmul algorithms of the tree to profile at each depth (`agent.tree_precision`)."""
     flat_optimizer: bool = False
-    """Also time the minibatch step with the optimizer on one flat parameter vector (`optax.flatten`)."""
+    """Also time the minibatch step with the optimizer on one flat parameter vector (`ppo.flat_optimizer`)."""
     skip_compile: bool = False
     """Leave out the compile seconds of one `Trainer.run` update (the physics' share dominates them)."""
     repeats: int = 20
@@ -126,7 +125,8 @@ def profile_agent(trainer, args: Args) -> dict:
     rollout_obs, rollout_keys = batch.obs[: args.num_envs], batch.agent_key[: args.num_envs]
     forward = jax.jit(functools.partial(acting.batched_apply, agent))
     result = {"forward_ms": median_milliseconds(forward, params, rollout_obs, rollout_keys, repeats=args.repeats)}
-    optimizers = {"": trainer.optimizer} | ({"_flat": optax.flatten(trainer.optimizer)} if args.flat_optimizer else {})
+    flat_config = dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, flat_optimizer=True))
+    optimizers = {"": trainer.optimizer} | ({"_flat": make_optimizer(flat_config)} if args.flat_optimizer else {})
     for suffix, optimizer in optimizers.items():
         step = jax.jit(functools.partial(minibatch_step, agent=agent, optimizer=optimizer, config=config))
         optimization = OptimizationState(params=params, opt_state=optimizer.init(params), key=jax.random.PRNGKey(2))

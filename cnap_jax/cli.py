@@ -130,7 +130,7 @@ class TrainArgs:
     policy_head_init: str | None = None
     """Policy-head init: orthogonal (gain 0.01) or pytorch (torch.nn.Linear's default, as the authors' code); default: the preset's."""
     flat_optimizer: bool = False
-    """Clip and Adam on one flat vector of all parameters, not leaf by leaf: faster on a GPU (benchmarks/RESULTS.md), rounding differently."""
+    """Clip and Adam on one flat vector of all parameters, not leaf by leaf: a shorter minibatch step on a GPU (benchmarks/RESULTS.md), rounding differently."""
     eval_episodes: int | None = None
     """Evaluation episodes per seed; default: 100 (when resuming: the run's)."""
     out: Path = Path("runs")

@@ -59,7 +59,7 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     """Global gradient-norm clip."""
     flat_optimizer: bool = False
-    """Clip and Adam on one flat vector of all parameters (`optax.flatten`), not leaf by leaf: faster on a GPU, but it sums the global norm in another order, so it rounds differently."""
+    """Clip and Adam on one flat vector of all parameters (`optax.flatten`), not leaf by leaf: a shorter minibatch step on a GPU, but it sums the global norm in another order, so it rounds differently."""
     normalize_advantages: bool = True
     """Standardize advantages within each minibatch."""
 

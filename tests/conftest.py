@@ -25,9 +25,10 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 # The tests' programs are tiny, so compiling them is most of the suite's time, and LLVM's
 # optimization passes much of the compiling: without them the suite takes about a quarter less
-# (benchmarks/RESULTS.md). It is the same program, rounded differently where LLVM would have contracted or vectorized, so the
-# bit-for-bit guard of the recorded parameters (test_reference_params.py) trains in a process
-# of its own under the user's flags, which the main process keeps for it.
+# (benchmarks/RESULTS.md). It is the same program, rounded differently where LLVM would have
+# contracted or vectorized, so the bit-for-bit guard of the recorded parameters
+# (test_reference_params.py) trains in a process of its own under the user's flags, which the
+# main process keeps for it.
 if "CNAP_JAX_TESTS_USER_XLA_FLAGS" not in os.environ:
     os.environ["CNAP_JAX_TESTS_USER_XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "")
     if "xla_backend_optimization_level" not in os.environ["CNAP_JAX_TESTS_USER_XLA_FLAGS"]:

@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import pytest
 
 SCRIPT = Path(__file__).parent / "scripts" / "reference_params.py"
@@ -28,12 +29,10 @@ def hashes() -> dict:
     env = dict(os.environ, XLA_FLAGS=os.environ["CNAP_JAX_TESTS_USER_XLA_FLAGS"])
     completed = subprocess.run([sys.executable, str(SCRIPT)], env=env, capture_output=True, text=True, timeout=900)
     assert completed.returncode == 0, completed.stderr[-2000:]
-    hashes = json.loads(completed.stdout.strip().splitlines()[-1])
-    if hashes["backend"] != "cpu":
-        pytest.skip("the hashes are the CPU backend's")
-    return hashes
+    return json.loads(completed.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the hashes are the CPU backend's")
 @pytest.mark.parametrize("name", sorted(RECORDED))
 def test_final_parameters_are_bit_for_bit_the_recorded_ones(hashes, name):
     assert hashes[name] == RECORDED[name]

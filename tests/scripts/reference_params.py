@@ -35,4 +35,4 @@ def params_sha256(config: TrainConfig) -> str:
     return digest.hexdigest()
 
 
-print(json.dumps({"backend": jax.default_backend(), "ppo": params_sha256(PPO), "cnap": params_sha256(CNAP)}))
+print(json.dumps({"ppo": params_sha256(PPO), "cnap": params_sha256(CNAP)}))
