@@ -6,10 +6,13 @@
 # It trains in experiments/runs/parallel_gpu, which a later call on the same warm machine finds with its
 # checkpoints and compilation cache and resumes. What experiments/runs/parallel carries and the machine lacks is
 # copied there first (nothing on the machine is overwritten), so that a fresh machine does not train finished units
-# again; an unfinished run starts again from zero there (a 3-seed checkpoint, ~260 MB, cannot come back).
+# again; only units trained on the same card come (the others train again). An unfinished run starts again from
+# zero there (a 3-seed checkpoint, ~260 MB, cannot come back).
 # Back in $OUT: gpu.txt (card, versions), train.log, and runs.tgz.* (the run folders without checkpoints,
 # parameters or cache; 15 MB parts, at most 6). Here: `mkdir -p experiments/runs/parallel &&
-# cat runs.tgz.* | tar xz -C experiments/runs/parallel`, then `python experiments/parallel_regime.py report`.
+# cat runs.tgz.* | tar xz -C experiments/runs/parallel`, then `python experiments/parallel_regime.py report`. A call on
+# another card than the carried units' returns those units trained again: unpack it into a folder of its own and
+# report with `--runs-dir` that folder.
 set -u
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "${WHEELS:-.whl}"/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
@@ -17,12 +20,28 @@ seconds=$1
 runs=experiments/runs/parallel_gpu
 mkdir -p "$runs"
 # A run folder comes whole or not at all (a partial one here keeps its checkpoints); Brax seeds one by one.
+# Only what was trained on this machine's card comes: the wall-clock comparison needs one card, so a unit
+# trained on another is trained again here.
+card=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -n 1)
+trained_here() {  # trained_here FILE: every device that FILE records is this card.
+  [ -e "$1" ] && [ "$(grep -c "\"device\": \"$card\"" "$1")" = "$(grep -c '"device"' "$1")" ]
+}
 for entry in experiments/runs/parallel/*; do
   [ -e "$entry" ] || continue
   name=${entry##*/}
   case $name in
-    *-brax) mkdir -p "$runs/$name" && cp -n "$entry"/seed_*.json "$runs/$name/" ;;
-    *) [ -e "$runs/$name" ] || cp -r "$entry" "$runs/" ;;
+    *-brax)
+      mkdir -p "$runs/$name"
+      for seed in "$entry"/seed_*.json; do
+        if trained_here "$seed"; then cp -n "$seed" "$runs/$name/"; else echo "not carried: $seed (not trained on $card)"; fi
+      done ;;
+    *)
+      unit=${name%%.*}
+      if trained_here "experiments/runs/parallel/$unit/processes.jsonl"; then
+        [ -e "$runs/$name" ] || cp -r "$entry" "$runs/"
+      else
+        echo "not carried: $entry (not trained on $card)"
+      fi ;;
   esac
 done
 { date -u; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv

@@ -465,8 +465,11 @@ def comparison_tables(env: str, present: dict[str, Series], eval_episodes: int) 
         (f"at {equal_steps:,} env steps", lambda s: np.broadcast_to(s.steps <= equal_steps, s.returns.shape)),
         (f"at {equal_seconds:.1f} training seconds per seed", lambda s: s.seconds <= equal_seconds),
     ):
-        lines += ["", f"## {env}, {label}", "", "| agent | measure | mean [95% CI] | IQM [95% CI] | P(agent > PPO) [95% CI] |",
-                  "|---|---|---|---|---|"]
+        lines += ["", f"## {env}, {label}", ""]
+        cards = sorted({series.card for series in present.values()})
+        if "seconds" in label and len(cards) > 1:
+            lines += [f"The runs trained on different cards ({'; '.join(cards)}): their seconds do not compare.", ""]
+        lines += ["| agent | measure | mean [95% CI] | IQM [95% CI] | P(agent > PPO) [95% CI] |", "|---|---|---|---|---|"]
         scores = {agent: score_up_to(series, within(series)) for agent, series in present.items()}
         for agent, agent_scores in scores.items():
             measure = "evaluation return" if agent == "brax" else "training return"

@@ -33,7 +33,7 @@ def log_process(run_dir: Path, updates: range, compile_seconds: float, suffix: s
     writer.close()
 
 
-def fabricate_run(runs_dir: Path, env: str, agent: str, offset: float, seeds: int = 3) -> Path:
+def fabricate_run(runs_dir: Path, env: str, agent: str, offset: float, seeds: int = 3, card: str = "test card") -> Path:
     """A finished run of ours: two processes (the second resumed at update 20 after logging to 24), training return offset + update + seed."""
     run_dir = runs_dir / f"{env}-{agent}"
     run_dir.mkdir(parents=True)
@@ -49,8 +49,8 @@ def fabricate_run(runs_dir: Path, env: str, agent: str, offset: float, seeds: in
     for seed in range(seeds):
         with tensorboardX.SummaryWriter(str(run_dir / "tensorboard" / f"seed_{seed}"), filename_suffix=".2") as writer:
             writer.add_scalar("eval/sampled_return", offset + seed, UPDATES * BATCH)
-    (run_dir / "processes.jsonl").write_text("".join(json.dumps({"device": "test card", "jax": "0.0"}) + "\n" for _ in range(2)))
-    (run_dir / "eval.json").write_text(json.dumps({"sampled": {"mean": offset, "std": 1.0}, "device": "test card"}))
+    (run_dir / "processes.jsonl").write_text("".join(json.dumps({"device": card, "jax": "0.0"}) + "\n" for _ in range(2)))
+    (run_dir / "eval.json").write_text(json.dumps({"sampled": {"mean": offset, "std": 1.0}, "device": card}))
     (runs_dir / f"{env}-{agent}.segments.jsonl").write_text('{"seconds": 30.0, "exit": -15}\n{"seconds": 25.0, "exit": 0}\n')
     (runs_dir / f"{env}-{agent}.provenance.jsonl").write_text(json.dumps(
         {"command": ["python", "-m", "cnap_jax.train", "--checkpoint-every", str(CHECKPOINT_EVERY)], "code": "abc1234"}) + "\n")
@@ -132,7 +132,20 @@ def test_report_compares_at_equal_steps_and_equal_wall_clock(tmp_path, load_expe
     assert row(final, "| CNAP Manual-Gaussian | 101.0 [").endswith("| 1.00 [1.00, 1.00] | 1.00 [1.00, 1.00] |")
     assert row(final, "| PPO (ours) | 1.0 [").endswith("| — | 0.00 [0.00, 0.00] |")
     assert "Not finished or not run: humanoid-learned_gaussian." in text
+    assert "different cards" not in text
     assert matplotlib.image.imread(tmp_path / "results" / "parallel_regime.png").shape[:2] == (396, 1210)
+
+
+def test_report_says_when_the_seconds_come_from_different_cards(tmp_path, load_experiment, few_bootstrap_replications):
+    script = load_experiment("parallel_regime")
+    runs = tmp_path / "runs"
+    fabricate_run(runs, "humanoid", "ppo", 0.0, card="card A")
+    fabricate_run(runs, "humanoid", "manual_gaussian", 100.0, card="card B")
+    script.report(script.Args(command="report", envs=("humanoid",), runs_dir=runs, results_dir=tmp_path / "results"))
+    sections = {section.split("\n")[0]: section for section in (tmp_path / "results" / "parallel_regime.md").read_text().split("\n## ")}
+    sentence = "The runs trained on different cards (card A; card B): their seconds do not compare."
+    assert sentence in sections["humanoid, at 13.3 training seconds per seed"]
+    assert sentence not in sections["humanoid, at 81,920 env steps"]
 
 
 @pytest.mark.slow
