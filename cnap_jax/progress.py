@@ -4,17 +4,28 @@ XLA compiles a training or evaluation program for tens of seconds to minutes bef
 step runs, and a progress bar started before that shows 0% and a meaningless rate. `phase`
 names such a wait and counts its seconds (once a second on a terminal, once at the end in a
 log file); the progress bars start after it, so their rates and ETAs leave compilation out.
+`compile_time` measures how much of a block went to making its programs.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import sys
 import threading
 import time
 from collections.abc import Iterator
 
+import jax
+
 TICK_SECONDS = 1.0
+COMPILE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/jaxpr_to_mlir_module_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
+"""JAX's monitoring events of making a program: tracing, lowering, and compiling it or reading it from the persistent cache."""
+CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
 
 
 def format_duration(seconds: float) -> str:
@@ -51,3 +62,43 @@ def phase(label: str) -> Iterator[None]:
             ticker.join()
         ending = "\r" if live else ""
         print(f"{ending}{label}: {format_duration(time.perf_counter() - start)}", file=sys.stderr, flush=True)
+
+
+@dataclasses.dataclass
+class CompileTime:
+    """What a block spent making XLA programs (see `compile_time`)."""
+
+    spans: list[tuple[float, float]] = dataclasses.field(default_factory=list)
+    """(start, end) wall times of each tracing, lowering or compilation; nested ones overlap."""
+    cache_hits: int = 0
+    """Programs read from JAX's persistent compilation cache instead of compiled."""
+
+    @property
+    def seconds(self) -> float:
+        """The wall seconds covered by at least one span: a jit traced inside another's tracing counts once."""
+        total, covered_until = 0.0, -float("inf")
+        for start, end in sorted(self.spans):
+            total += max(0.0, end - max(start, covered_until))
+            covered_until = max(covered_until, end)
+        return total
+
+
+@contextlib.contextmanager
+def compile_time() -> Iterator[CompileTime]:
+    """Collects, from JAX's monitoring events, the programs the block traces, lowers and compiles (or reads back)."""
+    clock = CompileTime()
+
+    def on_span(event: str, start: float, end: float, **_) -> None:
+        if event in COMPILE_EVENTS:
+            clock.spans.append((start, end))
+
+    def on_event(event: str, **_) -> None:
+        clock.cache_hits += event == CACHE_HIT_EVENT
+
+    jax.monitoring.register_event_time_span_listener(on_span)
+    jax.monitoring.register_event_listener(on_event)
+    try:
+        yield clock
+    finally:
+        jax.monitoring.unregister_event_time_span_listener(on_span)
+        jax.monitoring.unregister_event_listener(on_event)

@@ -23,8 +23,9 @@ import json
 import os
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Union
+from typing import Annotated, Any, Union
 
 import jax
 import numpy as np
@@ -33,6 +34,7 @@ import tyro
 from cnap_jax.config import TrainConfig, preset
 from cnap_jax.envs import make_env
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
+from cnap_jax.progress import CompileTime, compile_time
 from cnap_jax.runs.episodes import evaluate_seeds
 from cnap_jax.runs.trained import eval_keys, train_keys
 from cnap_jax.training.loop import jit_train_seeds, make_train
@@ -238,6 +240,16 @@ class Row:
     """The commit of the code that measured it (`+changes`: with uncommitted changes; `unknown`: not a git checkout or not recorded)."""
     training_rollout_means: list[list[float]] = dataclasses.field(default_factory=list)
     """Per seed, the mean return of each training rollout's 5 episodes `[20]` (sampled policy); empty in rows stored before it was kept."""
+    compile_seconds: float | None = None
+    """Of `seconds`: making the row's programs (tracing, lowering, compiling or reading them from the persistent cache); None in rows stored before it was kept, as the three below."""
+    cache_hits: int | None = None
+    """Programs read from the persistent compilation cache."""
+    pretraining_seconds: float | None = None
+    """Of `seconds`: running the transition pre-training, compilation excluded (0: none, or shared with an earlier row)."""
+    training_seconds: float | None = None
+    """Of `seconds`: running the training program, compilation excluded."""
+    evaluation_seconds: float | None = None
+    """Of `seconds`: running the evaluation, compilation excluded."""
 
 
 def pretraining_settings(config: TrainConfig) -> tuple:
@@ -257,20 +269,32 @@ def measure(variant: Variant, settings: Settings, pretrained: dict[tuple, Pretra
     """
     config = variant.config(settings.seeds, settings.eval_episodes, settings.seed)
     start = time.perf_counter()
+    compiling: list[CompileTime] = []
+    running: dict[str, float] = {"pretraining": 0.0}
+
+    def timed(phase: str, run: Callable[[], Any]) -> Any:
+        """`run()`, its wall time less its compilation kept in `running[phase]`."""
+        with compile_time() as clock:
+            phase_start = time.perf_counter()
+            result = jax.block_until_ready(run())
+        compiling.append(clock)
+        running[phase] = time.perf_counter() - phase_start - clock.seconds
+        return result
+
     trainer = make_train(config)
     keys = train_keys(config)
     shared = None
     if config.agent.kind == "cnap":
         pretraining = pretraining_settings(config)
         if pretraining not in pretrained:
-            pretrained[pretraining] = jax.jit(vmap_seeds(trainer.pretrained))(keys)
+            pretrained[pretraining] = timed("pretraining", lambda: jax.jit(vmap_seeds(trainer.pretrained))(keys))
         shared = pretrained[pretraining]
-    states, metrics = jit_train_seeds(trainer)(keys, shared)
+    states, metrics = timed("training", lambda: jit_train_seeds(trainer)(keys, shared))
     training_returns = jax.device_get(metrics["train/episode_return"])  # [S, 20]
-    returns = evaluate_seeds(
+    returns = timed("evaluation", lambda: evaluate_seeds(
         trainer.agent, states.params, states.obs_stats, eval_keys(config),
         env=make_env("mountaincar", settings.eval_episodes), config=config, modes=("sampled",),
-    )["sampled"]  # [S, E]
+    )["sampled"])  # [S, E]
     return Row(
         mean=float(returns.mean()),
         std=float(returns.std()),
@@ -281,6 +305,11 @@ def measure(variant: Variant, settings: Settings, pretrained: dict[tuple, Pretra
         device=jax.devices()[0].device_kind,
         code=code,
         training_rollout_means=training_returns.tolist(),
+        compile_seconds=sum(clock.seconds for clock in compiling),
+        cache_hits=sum(clock.cache_hits for clock in compiling),
+        pretraining_seconds=running["pretraining"],
+        training_seconds=running["training"],
+        evaluation_seconds=running["evaluation"],
     )
 
 
@@ -337,7 +366,10 @@ def run_measure(args: Measure) -> None:
             rows = {**load_store(args.results_dir)[1], variant.key: row}
             store.write_text(json.dumps({"settings": settings, "rows": {k: dataclasses.asdict(v) for k, v in rows.items()}}, indent=1))
             solved = solved_seeds(row.seed_means)
-            print(f"{variant.key}: {row.mean:.2f} +- {row.std:.2f}, {solved}/{args.seeds} seeds solved, {row.seconds:.0f} s", flush=True)
+            print(f"{variant.key}: {row.mean:.2f} +- {row.std:.2f}, {solved}/{args.seeds} seeds solved, {row.seconds:.0f} s "
+                  f"(compilation {row.compile_seconds:.0f} s with {row.cache_hits} cache hits, pre-training "
+                  f"{row.pretraining_seconds:.0f} s, training {row.training_seconds:.0f} s, evaluation {row.evaluation_seconds:.0f} s)",
+                  flush=True)
     print(f"done in {time.perf_counter() - start:.0f} s; {len(rows)} rows in {store}")
 
 

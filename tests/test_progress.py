@@ -1,6 +1,9 @@
-"""Phases say when they start and how long they took; durations read as a person would write them."""
+"""Phases say when they start and how long they took; durations read as a person would write them; compile_time counts compilation."""
 
-from cnap_jax.progress import format_duration, phase
+import jax
+import jax.numpy as jnp
+
+from cnap_jax.progress import CompileTime, compile_time, format_duration, phase
 
 
 def test_phases_say_how_long_they_take(capsys):
@@ -8,3 +11,20 @@ def test_phases_say_how_long_they_take(capsys):
         pass
     assert capsys.readouterr().err == "compiling...\ncompiling: 0 s\n"
     assert [format_duration(seconds) for seconds in (42, 725, 12000)] == ["42 s", "12 min 5 s", "3 h 20 min"]
+
+
+def test_compile_time_counts_a_new_program_once_and_a_compiled_one_not():
+    @jax.jit
+    def program(x):
+        return jnp.tanh(x) @ x.T
+
+    with compile_time() as first:
+        program(jnp.ones((8, 8))).block_until_ready()
+    with compile_time() as again:
+        program(jnp.ones((8, 8))).block_until_ready()
+    assert first.seconds > 0 and len(first.spans) >= 3  # traced, lowered, compiled
+    assert again.seconds == 0 and again.spans == [] and again.cache_hits == 0
+
+
+def test_compile_time_counts_overlapping_spans_once():
+    assert CompileTime(spans=[(1.0, 3.0), (0.0, 2.0), (5.0, 6.0), (5.5, 5.75)]).seconds == 4.0
