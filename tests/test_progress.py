@@ -13,7 +13,7 @@ def test_phases_say_how_long_they_take(capsys):
     assert [format_duration(seconds) for seconds in (42, 725, 12000)] == ["42 s", "12 min 5 s", "3 h 20 min"]
 
 
-def test_compile_time_counts_a_new_program_once_and_a_compiled_one_not():
+def test_compile_time_sees_a_new_program_and_not_a_compiled_one():
     @jax.jit
     def program(x):
         return jnp.tanh(x) @ x.T
