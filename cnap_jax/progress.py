@@ -93,7 +93,8 @@ def compile_time() -> Iterator[CompileTime]:
             clock.spans.append((start, end))
 
     def on_event(event: str, **_) -> None:
-        clock.cache_hits += event == CACHE_HIT_EVENT
+        if event == CACHE_HIT_EVENT:
+            clock.cache_hits += 1
 
     jax.monitoring.register_event_time_span_listener(on_span)
     jax.monitoring.register_event_listener(on_event)

@@ -460,15 +460,15 @@ def comparison_tables(env: str, present: dict[str, Series], eval_episodes: int) 
     """An env's tables at equal env steps, at equal wall-clock and of the final evaluation, and one reading per CNAP agent and point."""
     equal_steps = min(int(series.steps[-1]) for series in present.values())
     equal_seconds = float(np.nanmin([np.nanmax(series.seconds[:, -1]) for series in present.values()]))
+    cards = sorted({series.card for series in present.values()})
+    clock_note = [f"The runs trained on different cards ({'; '.join(cards)}): their seconds do not compare.", ""]
     lines, readings = [], []
-    for label, within in (
-        (f"at {equal_steps:,} env steps", lambda s: np.broadcast_to(s.steps <= equal_steps, s.returns.shape)),
-        (f"at {equal_seconds:.1f} training seconds per seed", lambda s: s.seconds <= equal_seconds),
+    for label, within, note in (
+        (f"at {equal_steps:,} env steps", lambda s: np.broadcast_to(s.steps <= equal_steps, s.returns.shape), []),
+        (f"at {equal_seconds:.1f} training seconds per seed", lambda s: s.seconds <= equal_seconds,
+         clock_note if len(cards) > 1 else []),
     ):
-        lines += ["", f"## {env}, {label}", ""]
-        cards = sorted({series.card for series in present.values()})
-        if "seconds" in label and len(cards) > 1:
-            lines += [f"The runs trained on different cards ({'; '.join(cards)}): their seconds do not compare.", ""]
+        lines += ["", f"## {env}, {label}", ""] + note
         lines += ["| agent | measure | mean [95% CI] | IQM [95% CI] | P(agent > PPO) [95% CI] |", "|---|---|---|---|---|"]
         scores = {agent: score_up_to(series, within(series)) for agent, series in present.items()}
         for agent, agent_scores in scores.items():

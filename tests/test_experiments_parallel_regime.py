@@ -66,6 +66,11 @@ def fabricate_brax(runs_dir: Path, env: str, seed: int) -> None:
         {"evals": evals, "seconds": 60.0, "device": "test card", "jax": "0.0", "code": "abc1234", "command": "brax"}))
 
 
+def report_sections(text: str) -> dict[str, str]:
+    """A report's sections by their heading (the text after `## `)."""
+    return {section.split("\n")[0]: section for section in text.split("\n## ")}
+
+
 def row(section: str, start: str) -> str:
     """The table row of a report section that starts with `start`."""
     return next(line for line in section.splitlines() if line.startswith(start))
@@ -120,7 +125,7 @@ def test_report_compares_at_equal_steps_and_equal_wall_clock(tmp_path, load_expe
     # 40 updates in 40 s over 3 seeds: 13.3 s per seed; compilation apart; the wall of both processes.
     assert "| humanoid | PPO (ours) | 3 | 81,920 | 8, 3 | 13.3 | 6,144 | 55 | 1.0 +- 0.8 | test card | 0.0 | abc1234 |" in text
     assert "| humanoid | Brax PPO | 3 | 81,920 | 6, 6, 6 | 40.0 | 2,048 | 180 | 55.0 +- 0.8 | test card | 0.0 | abc1234 |" in text
-    sections = {section.split("\n")[0]: section for section in text.split("\n## ")}
+    sections = report_sections(text)
     # At equal steps our scores are the mean of the last 10% of the 40 updates (37-40), Brax's its last evaluation.
     at_steps = sections["humanoid, at 81,920 env steps"]
     assert "| PPO (ours) | training return | 39.5 [" in at_steps and "| Brax PPO | evaluation return | 55.0 [" in at_steps
@@ -142,7 +147,7 @@ def test_report_says_when_the_seconds_come_from_different_cards(tmp_path, load_e
     fabricate_run(runs, "humanoid", "ppo", 0.0, card="card A")
     fabricate_run(runs, "humanoid", "manual_gaussian", 100.0, card="card B")
     script.report(script.Args(command="report", envs=("humanoid",), runs_dir=runs, results_dir=tmp_path / "results"))
-    sections = {section.split("\n")[0]: section for section in (tmp_path / "results" / "parallel_regime.md").read_text().split("\n## ")}
+    sections = report_sections((tmp_path / "results" / "parallel_regime.md").read_text())
     sentence = "The runs trained on different cards (card A; card B): their seconds do not compare."
     assert sentence in sections["humanoid, at 13.3 training seconds per seed"]
     assert sentence not in sections["humanoid, at 81,920 env steps"]
