@@ -11,6 +11,9 @@ For the same env, batch and widths as `throughput.py` (default: humanoid, the `f
   step, beside PPO's;
 * kernels: instructions of the optimized program of one minibatch step outside loops
   (fusions, library calls, copies), a proxy for the kernels it launches;
+* work: XLA's count of the floating-point operations and bytes accessed by the forward pass
+  and the minibatch step, and the rates they ran at, against which the card's peak says
+  whether a part is bound by arithmetic or by something else (memory, launches);
 * with `--flat-optimizer`, the same minibatch step with clipping and Adam on one flat vector
   of all parameters (`ppo.flat_optimizer`, off by default: it changes the global norm's
   summation order) instead of leaf by leaf.
@@ -96,6 +99,15 @@ def launched_instructions(compiled_text: str) -> dict[str, int]:
     return dict(sorted(counts.items(), key=lambda item: -item[1]))
 
 
+def xla_work(compiled, milliseconds: float) -> dict[str, float]:
+    """XLA's floating-point operations and bytes accessed of a compiled program (a loop's body counted once), and their rates."""
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost  # a list of one dict in older jax
+    gflop, gbytes = cost.get("flops", 0.0) / 1e9, cost.get("bytes accessed", 0.0) / 1e9
+    return {"gflop": gflop, "gbytes": gbytes, "gflop_per_s": gflop / milliseconds * 1e3,
+            "gbytes_per_s": gbytes / milliseconds * 1e3}
+
+
 def compile_seconds(trainer) -> dict[str, float]:
     """Seconds to lower and to compile one update of `trainer.run`."""
     state = jax.block_until_ready(jax.jit(trainer.init)(jax.random.PRNGKey(0)))
@@ -125,13 +137,17 @@ def profile_agent(trainer, args: Args) -> dict:
     rollout_obs, rollout_keys = batch.obs[: args.num_envs], batch.agent_key[: args.num_envs]
     forward = jax.jit(functools.partial(acting.batched_apply, agent))
     result = {"forward_ms": median_milliseconds(forward, params, rollout_obs, rollout_keys, repeats=args.repeats)}
+    result["forward_work"] = xla_work(forward.lower(params, rollout_obs, rollout_keys).compile(), result["forward_ms"])
     flat_config = dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, flat_optimizer=True))
     optimizers = {"": trainer.optimizer} | ({"_flat": make_optimizer(flat_config)} if args.flat_optimizer else {})
     for suffix, optimizer in optimizers.items():
         step = jax.jit(functools.partial(minibatch_step, agent=agent, optimizer=optimizer, config=config))
         optimization = OptimizationState(params=params, opt_state=optimizer.init(params), key=jax.random.PRNGKey(2))
-        result[f"minibatch_step{suffix}_ms"] = median_milliseconds(step, optimization, batch, repeats=args.repeats)
-        result[f"minibatch_step{suffix}_instructions"] = launched_instructions(step.lower(optimization, batch).compile().as_text())
+        milliseconds = median_milliseconds(step, optimization, batch, repeats=args.repeats)
+        compiled = step.lower(optimization, batch).compile()
+        result[f"minibatch_step{suffix}_ms"] = milliseconds
+        result[f"minibatch_step{suffix}_instructions"] = launched_instructions(compiled.as_text())
+        result[f"minibatch_step{suffix}_work"] = xla_work(compiled, milliseconds)
         if suffix == "" and args.trace_dir and config.agent.kind == "cnap":
             with jax.profiler.trace(args.trace_dir):
                 jax.block_until_ready(step(optimization, batch))
