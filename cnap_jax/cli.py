@@ -34,6 +34,7 @@ from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
+from cnap_jax.progress import COMPILATION_CACHE_FOLDER, use_compilation_cache
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_lock import RunLocked
 from cnap_jax.runs.trained import abstract_train_state, trainer_for
@@ -155,6 +156,8 @@ class TrainArgs:
     """Show the full traceback of a failure instead of its one-sentence description."""
     time_limit: float | None = None
     """Seconds this process may train for: before a chunk that would pass it, save a checkpoint and exit with 124 (continue with --resume)."""
+    compilation_cache: bool = True
+    """Keep the compiled programs in a jax_cache folder beside the run folder (JAX's persistent compilation cache; JAX_COMPILATION_CACHE_DIR names another), so that --resume and a repeated run read them back instead of compiling them again."""
 
 
 def config_from_args(args: TrainArgs) -> TrainConfig:
@@ -274,6 +277,8 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
     A new run that fails before it has checkpointed any training (an out-of-memory compilation,
     say) is removed, so that its name can be used again with other settings.
     """
+    if args.compilation_cache:
+        use_compilation_cache(run_dir.parent / COMPILATION_CACHE_FOLDER)
     resume = None
     if args.resume is not None:
         trainer, run_dir, settings, resume = prepare_resume(args)

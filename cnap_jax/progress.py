@@ -4,7 +4,8 @@ XLA compiles a training or evaluation program for tens of seconds to minutes bef
 step runs, and a progress bar started before that shows 0% and a meaningless rate. `phase`
 names such a wait and counts its seconds (once a second on a terminal, once at the end in a
 log file); the progress bars start after it, so their rates and ETAs leave compilation out.
-`compile_time` measures how much of a block went to making its programs.
+`compile_time` measures how much of a block went to making its programs, and
+`use_compilation_cache` keeps them on disk, so that a resumed or repeated run reads them back.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import jax
 
@@ -26,6 +28,8 @@ COMPILE_EVENTS = (
 )
 """JAX's monitoring events of making a program: tracing, lowering, and compiling it or reading it from the persistent cache."""
 CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+COMPILATION_CACHE_FOLDER = "jax_cache"
+"""The folder of compiled programs that the commands keep beside their run folders."""
 
 
 def format_duration(seconds: float) -> str:
@@ -103,3 +107,16 @@ def compile_time() -> Iterator[CompileTime]:
     finally:
         jax.monitoring.unregister_event_time_span_listener(on_span)
         jax.monitoring.unregister_event_listener(on_event)
+
+
+def use_compilation_cache(folder: Path) -> str:
+    """Keeps the programs XLA compiles from now on in `folder` (JAX's persistent compilation cache) and returns the folder in use.
+
+    A cache already set (`JAX_COMPILATION_CACHE_DIR`, or `jax.config`) is left as it is. A
+    program read back is the executable XLA would compile again, so results do not change.
+    """
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    return str(folder)

@@ -20,7 +20,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
 import subprocess
 import time
 from collections.abc import Callable
@@ -34,7 +33,7 @@ import tyro
 from cnap_jax.config import TrainConfig, preset
 from cnap_jax.envs import make_env
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
-from cnap_jax.progress import CompileTime, compile_time
+from cnap_jax.progress import CompileTime, compile_time, use_compilation_cache
 from cnap_jax.runs.episodes import evaluate_seeds
 from cnap_jax.runs.trained import eval_keys, train_keys
 from cnap_jax.training.loop import jit_train_seeds, make_train
@@ -345,8 +344,8 @@ def run_measure(args: Measure) -> None:
     saved_settings, rows = load_store(args.results_dir)
     if saved_settings and saved_settings != settings:
         raise SystemExit(f"error: {store} holds rows measured with {saved_settings}, not {settings}; choose another --results-dir.")
-    if args.compilation_cache is not None and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-        jax.config.update("jax_compilation_cache_dir", str(args.compilation_cache))
+    if args.compilation_cache is not None:
+        use_compilation_cache(args.compilation_cache)
     pretrained: dict[tuple, PretrainedTransition] = {}
     code = code_version()  # Before the first row rewrites the tracked results.
     start = time.perf_counter()

@@ -1,9 +1,9 @@
-"""Phases say when they start and how long they took; durations read as a person would write them; compile_time counts compilation."""
+"""Phases say when they start and how long they took; durations read as a person would write them; compile_time counts compilation; use_compilation_cache keeps a cache already set."""
 
 import jax
 import jax.numpy as jnp
 
-from cnap_jax.progress import CompileTime, compile_time, format_duration, phase
+from cnap_jax.progress import CompileTime, compile_time, format_duration, phase, use_compilation_cache
 
 
 def test_phases_say_how_long_they_take(capsys):
@@ -28,3 +28,16 @@ def test_compile_time_sees_a_new_program_and_not_a_compiled_one():
 
 def test_compile_time_counts_overlapping_spans_once():
     assert CompileTime(spans=[(1.0, 3.0), (0.0, 2.0), (5.0, 6.0), (5.5, 5.75)]).seconds == 4.0
+
+
+def test_use_compilation_cache_sets_a_folder_only_where_none_is_set(tmp_path):
+    session_cache = jax.config.jax_compilation_cache_dir  # conftest's, through JAX_COMPILATION_CACHE_DIR
+    assert session_cache
+    assert use_compilation_cache(tmp_path / "runs" / "jax_cache") == session_cache
+    assert jax.config.jax_compilation_cache_dir == session_cache
+    jax.config.update("jax_compilation_cache_dir", None)
+    try:
+        assert use_compilation_cache(tmp_path / "runs" / "jax_cache") == str(tmp_path / "runs" / "jax_cache")
+        assert jax.config.jax_compilation_cache_dir == str(tmp_path / "runs" / "jax_cache")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", session_cache)
