@@ -4,7 +4,8 @@
 cannot be written, the device's memory, a run folder in use) into one sentence that says
 what happened, where, and what to do. `quiet_library_noise()` silences what orbax,
 tensorstore and asyncio print around such a failure: the tracebacks of their background
-threads and of the event loops they close, which bury the one useful line.
+threads and of the event loops they close, which bury the one useful line. It also puts JAX's
+warning about a compilation-cache entry it cannot read on one line.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import os
 import re
 import sys
 import threading
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
@@ -140,6 +142,23 @@ def close_all(closers: Iterable[Callable[[], None]], failing: BaseException | No
         raise errors[0]
 
 
+COMPILATION_CACHE_WARNING = re.compile(r"Error reading persistent compilation cache entry")
+"""JAX's warning when an entry of the persistent compilation cache cannot be read (it then compiles the program)."""
+
+
+def _one_line_cache_warnings(previous: Callable) -> Callable:
+    """A `warnings.showwarning` that prints JAX's compilation-cache warnings as one line and passes the rest to `previous`."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if not COMPILATION_CACHE_WARNING.match(str(message)):
+            return previous(message, category, filename, lineno, file, line)
+        # JAX does not replace a damaged entry, so the warning would come back at every run.
+        folder = jax.config.jax_compilation_cache_dir
+        print(f"warning: {message}; the program is compiled instead, at every run until {folder} is deleted.", file=sys.stderr)
+
+    return show
+
+
 class _DropLibraryNoise(logging.Filter):
     def filter(self, record: logging.LogRecord) -> bool:
         return False
@@ -151,7 +170,7 @@ def _is_noise(exception_type: type, value: BaseException) -> bool:
 
 @contextlib.contextmanager
 def quiet_library_noise(debug: bool = False) -> Iterator[None]:
-    """Silences orbax's, tensorstore's and asyncio's error logs and their background threads' tracebacks.
+    """Silences orbax's, tensorstore's and asyncio's error logs and their background threads' tracebacks; JAX's cache warnings take one line.
 
     What they report also reaches the main thread as the exception that `describe` turns
     into a sentence; with `debug` nothing is silenced.
@@ -162,6 +181,8 @@ def quiet_library_noise(debug: bool = False) -> Iterator[None]:
     loggers = [logging.getLogger(name) for name in ("absl", "asyncio")]
     drop = _DropLibraryNoise()
     previous_hooks = (sys.excepthook, threading.excepthook, sys.unraisablehook)
+    previous_showwarning = warnings.showwarning
+    warnings.showwarning = _one_line_cache_warnings(previous_showwarning)
     sys.excepthook = lambda kind, value, trace: None if _is_noise(kind, value) else previous_hooks[0](kind, value, trace)
     threading.excepthook = lambda hook_args: None if _is_noise(hook_args.exc_type, hook_args.exc_value) else previous_hooks[1](hook_args)
     sys.unraisablehook = lambda hook_args: None if _is_noise(hook_args.exc_type, hook_args.exc_value) else previous_hooks[2](hook_args)
@@ -173,3 +194,4 @@ def quiet_library_noise(debug: bool = False) -> Iterator[None]:
         for logger in loggers:
             logger.removeFilter(drop)
         sys.excepthook, threading.excepthook, sys.unraisablehook = previous_hooks
+        warnings.showwarning = previous_showwarning

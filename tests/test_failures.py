@@ -3,12 +3,13 @@
 import contextlib
 import os
 import subprocess
+import warnings
 
 import jax
 import pytest
 
 from cnap_jax import cli
-from cnap_jax.failures import describe
+from cnap_jax.failures import describe, quiet_library_noise
 from cnap_jax.runs import training_run
 from cnap_jax.training import chunked
 from tiny_runs import TINY_ARGS, final_state, problem_lines, saved_steps
@@ -106,3 +107,15 @@ def test_out_of_memory_in_xla_is_one_sentence_and_leaves_no_folder(tmp_path, cap
 def test_unexpected_errors_keep_their_traceback():
     assert describe(KeyError("seed")) is None
     assert describe(OSError(30, "Read-only file system", "/runs/x")) == "/runs/x is on a read-only file system; choose a writable place for it."
+
+
+def test_a_compilation_cache_entry_jax_cannot_read_is_one_line(capsys):
+    jax_message = "Error reading persistent compilation cache entry for 'jit_run_chunk': error: Error -3 while decompressing data"
+    with warnings.catch_warnings(record=True) as others, quiet_library_noise():
+        warnings.simplefilter("always")
+        warnings.warn_explicit(jax_message, UserWarning, "jax/_src/compiler.py", 782)
+        warnings.warn_explicit("another library's warning", UserWarning, "somewhere.py", 1)
+    folder = jax.config.jax_compilation_cache_dir
+    assert capsys.readouterr().err.splitlines() == [
+        f"warning: {jax_message}; the program is compiled instead, at every run until {folder} is deleted."]
+    assert [str(warning.message) for warning in others] == ["another library's warning"]
