@@ -78,7 +78,7 @@ class Args:
 
 
 def median_milliseconds(fn, *args, repeats: int) -> float:
-    """Median wall time of `fn(*args)` over `repeats` calls, after one call that compiles."""
+    """Median wall time of `fn(*args)` over `repeats` calls, after one untimed call (which compiles a jitted `fn`)."""
     jax.block_until_ready(fn(*args))
     times = []
     for _ in range(repeats):
@@ -135,19 +135,19 @@ def profile_agent(trainer, args: Args) -> dict:
     params = agent.init(jax.random.PRNGKey(0), trainer.env.observation_size)
     batch = minibatch(trainer, params, config.ppo.minibatch_size, jax.random.PRNGKey(1))
     rollout_obs, rollout_keys = batch.obs[: args.num_envs], batch.agent_key[: args.num_envs]
-    forward = jax.jit(functools.partial(acting.batched_apply, agent))
+    forward = jax.jit(functools.partial(acting.batched_apply, agent)).lower(params, rollout_obs, rollout_keys).compile()
     result = {"forward_ms": median_milliseconds(forward, params, rollout_obs, rollout_keys, repeats=args.repeats)}
-    result["forward_work"] = xla_work(forward.lower(params, rollout_obs, rollout_keys).compile(), result["forward_ms"])
+    result["forward_work"] = xla_work(forward, result["forward_ms"])
     flat_config = dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, flat_optimizer=True))
     optimizers = {"": trainer.optimizer} | ({"_flat": make_optimizer(flat_config)} if args.flat_optimizer else {})
     for suffix, optimizer in optimizers.items():
-        step = jax.jit(functools.partial(minibatch_step, agent=agent, optimizer=optimizer, config=config))
         optimization = OptimizationState(params=params, opt_state=optimizer.init(params), key=jax.random.PRNGKey(2))
+        step = jax.jit(functools.partial(minibatch_step, agent=agent, optimizer=optimizer, config=config))
+        step = step.lower(optimization, batch).compile()
         milliseconds = median_milliseconds(step, optimization, batch, repeats=args.repeats)
-        compiled = step.lower(optimization, batch).compile()
         result[f"minibatch_step{suffix}_ms"] = milliseconds
-        result[f"minibatch_step{suffix}_instructions"] = launched_instructions(compiled.as_text())
-        result[f"minibatch_step{suffix}_work"] = xla_work(compiled, milliseconds)
+        result[f"minibatch_step{suffix}_instructions"] = launched_instructions(step.as_text())
+        result[f"minibatch_step{suffix}_work"] = xla_work(step, milliseconds)
         if suffix == "" and args.trace_dir and config.agent.kind == "cnap":
             with jax.profiler.trace(args.trace_dir):
                 jax.block_until_ready(step(optimization, batch))
