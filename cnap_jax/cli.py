@@ -10,7 +10,10 @@ observation statistics). `--resume RUN_DIR` continues a run from its newest good
 of this process only) and `resumed_at_update` (the update this process started from; 0 for
 a new run), so a resumed run's `train_seconds` is not mistaken for the whole run's.
 `processes.jsonl` has a line per training process of the run (`resumed_at_update`,
-`device`, `jax`, `started`): a run resumed on other machines says so.
+`device`, `jax`, `started`): a run resumed on other machines says so. When the process
+ends, stopped or not, its line gets `seconds` (`compile`: tracing, lowering and compiling or
+reading programs from the cache; `initialize`, `train`, `evaluate`: each phase less its
+compilation) and `cache_hits`.
 
 While a process trains into a run folder it holds the folder's lock (`cnap_jax.runs.run_lock`);
 SIGTERM, SIGINT and `--time-limit` stop it with a checkpoint (`cnap_jax.training.stopping`); and an

@@ -4,8 +4,9 @@ XLA compiles a training or evaluation program for tens of seconds to minutes bef
 step runs, and a progress bar started before that shows 0% and a meaningless rate. `phase`
 names such a wait and counts its seconds (once a second on a terminal, once at the end in a
 log file); the progress bars start after it, so their rates and ETAs leave compilation out.
-`compile_time` measures how much of a block went to making its programs, and
-`use_compilation_cache` keeps them on disk, so that a resumed or repeated run reads them back.
+`compile_time` measures how much of a block went to making its programs, `PhaseSeconds` splits a
+command's seconds into its phases and that making, and `use_compilation_cache` keeps the programs
+on disk, so that a resumed or repeated run reads them back.
 """
 
 from __future__ import annotations
@@ -107,6 +108,35 @@ def compile_time() -> Iterator[CompileTime]:
     finally:
         jax.monitoring.unregister_event_time_span_listener(on_span)
         jax.monitoring.unregister_event_listener(on_event)
+
+
+@dataclasses.dataclass
+class PhaseSeconds:
+    """A command's seconds by phase, each less what it spent making programs, which is counted apart (see `timed`)."""
+
+    running: dict[str, float] = dataclasses.field(default_factory=dict)
+    """phase -> the wall seconds of its blocks, less their tracing, lowering and compiling."""
+    compile_seconds: float = 0.0
+    """The tracing, lowering and compiling (or reading back) of every program the timed blocks made."""
+    cache_hits: int = 0
+    """Programs the timed blocks read from the persistent compilation cache."""
+
+    @contextlib.contextmanager
+    def timed(self, phase_name: str) -> Iterator[None]:
+        """Adds the block's seconds to phase `phase_name`, and the programs it made to `compile_seconds`, also when it raises.
+
+        The block should wait for its results (`jax.block_until_ready`, `jax.device_get`):
+        JAX dispatches asynchronously, and work still running at its end counts to the next.
+        """
+        start = time.perf_counter()
+        with compile_time() as clock:
+            try:
+                yield
+            finally:
+                making = clock.seconds
+                self.running[phase_name] = self.running.get(phase_name, 0.0) + time.perf_counter() - start - making
+                self.compile_seconds += making
+                self.cache_hits += clock.cache_hits
 
 
 def use_compilation_cache(folder: Path) -> str:

@@ -33,7 +33,7 @@ import tyro
 from cnap_jax.config import TrainConfig, preset
 from cnap_jax.envs import make_env
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
-from cnap_jax.progress import CompileTime, compile_time, use_compilation_cache
+from cnap_jax.progress import PhaseSeconds, use_compilation_cache
 from cnap_jax.runs.episodes import evaluate_seeds
 from cnap_jax.runs.trained import eval_keys, train_keys
 from cnap_jax.training.loop import jit_train_seeds, make_train
@@ -268,17 +268,12 @@ def measure(variant: Variant, settings: Settings, pretrained: dict[tuple, Pretra
     """
     config = variant.config(settings.seeds, settings.eval_episodes, settings.seed)
     start = time.perf_counter()
-    compiling: list[CompileTime] = []
-    running: dict[str, float] = {"pretraining": 0.0}
+    phases = PhaseSeconds(running={"pretraining": 0.0})
 
     def timed(phase: str, run: Callable[[], Any]) -> Any:
-        """`run()`, its wall time less its compilation kept in `running[phase]`."""
-        with compile_time() as clock:
-            phase_start = time.perf_counter()
-            result = jax.block_until_ready(run())
-        compiling.append(clock)
-        running[phase] = time.perf_counter() - phase_start - clock.seconds
-        return result
+        """`run()`, its seconds counted to `phase` of `phases`."""
+        with phases.timed(phase):
+            return jax.block_until_ready(run())
 
     trainer = make_train(config)
     keys = train_keys(config)
@@ -304,11 +299,11 @@ def measure(variant: Variant, settings: Settings, pretrained: dict[tuple, Pretra
         device=jax.devices()[0].device_kind,
         code=code,
         training_rollout_means=training_returns.tolist(),
-        compile_seconds=sum(clock.seconds for clock in compiling),
-        cache_hits=sum(clock.cache_hits for clock in compiling),
-        pretraining_seconds=running["pretraining"],
-        training_seconds=running["training"],
-        evaluation_seconds=running["evaluation"],
+        compile_seconds=phases.compile_seconds,
+        cache_hits=phases.cache_hits,
+        pretraining_seconds=phases.running["pretraining"],
+        training_seconds=phases.running["training"],
+        evaluation_seconds=phases.running["evaluation"],
     )
 
 

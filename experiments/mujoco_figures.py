@@ -240,6 +240,8 @@ class Curve:
     """Every process of the run, summed over the device calls it was spread over."""
     lanes: int
     """Agents trained in the same run (their lanes share `wall_seconds`)."""
+    phase_seconds: dict[str, float]
+    """Phase -> seconds, summed over the run's processes that recorded them (processes.jsonl); {} if none did."""
 
 
 def card_of_run(folder, evaluation: dict) -> str:
@@ -251,6 +253,23 @@ def card_of_run(folder, evaluation: dict) -> str:
     if not processes:
         return evaluation.get("device", "n/a")
     return " + ".join(dict.fromkeys(process["device"] for process in processes))
+
+
+def phase_seconds_of_run(folder) -> dict[str, float]:
+    """The seconds of each phase (`compile`, `initialize`, `train`, `evaluate`) of a run (a `RunFolder`), summed over its processes that recorded them."""
+    totals: dict[str, float] = {}
+    for process in folder.read_processes():
+        for name, seconds in process.get("seconds", {}).items():
+            totals[name] = totals.get(name, 0.0) + seconds
+    return totals
+
+
+def format_phase_seconds(phases: dict[str, float]) -> str:
+    """`compile / train / evaluate` seconds, the initialization counted to training; `n/a` for runs from before they were recorded."""
+    if not phases:
+        return "n/a"
+    train = phases.get("initialize", 0.0) + phases.get("train", 0.0)
+    return f"{phases.get('compile', 0.0):.0f} / {train:.0f} / {phases.get('evaluate', 0.0):.0f}"
 
 
 def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
@@ -268,11 +287,12 @@ def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     segments = args.runs_dir / f"{run_name(env, agent)}.segments.jsonl"
     wall = sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()) if segments.exists() else float("nan")
     card = card_of_run(folder, evaluation)
+    phases = phase_seconds_of_run(folder)
     if agent != LANES:
-        return {agent: Curve(metrics["update"], steps, returns, evaluation, card, wall, 1)}
+        return {agent: Curve(metrics["update"], steps, returns, evaluation, card, wall, 1, phases)}
     lanes = folder.read_config().seeds_by_sampler()
     return {
-        sampler: Curve(metrics["update"], steps, returns[seeds], evaluation.get("lanes", {}).get(sampler, {}), card, wall, len(lanes))
+        sampler: Curve(metrics["update"], steps, returns[seeds], evaluation.get("lanes", {}).get(sampler, {}), card, wall, len(lanes), phases)
         for sampler, seeds in lanes.items()
     }
 
@@ -303,9 +323,12 @@ def report(args: Args) -> None:
              "updates up to the last one of the env's shortest run, so that runs stopped at different "
              "points compare. Wall seconds: every process of the run (compilation, "
              "training, checkpoints and evaluation), summed over the device calls it was spread over; "
-             "samplers trained as lanes of one run share it.", "",
-             "| env | agent | seeds | env steps | training return | at equal steps | eval greedy | eval sampled | wall seconds | card |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "samplers trained as lanes of one run share it. Compile / train / evaluate: the same processes' "
+             "seconds making programs (tracing, lowering, compiling or reading them from the cache), training "
+             "(with the initialization and checkpoints) and evaluating, each less its compilation; n/a for "
+             "processes from before they were recorded.", "",
+             "| env | agent | seeds | env steps | training return | at equal steps | eval greedy | eval sampled | wall seconds | compile / train / evaluate s | card |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     with (args.results_dir / "mujoco_curves.csv").open("w", newline="") as file:
         writer = csv.writer(file)
         writer.writerow(["env", "agent", "seed", "update", "env_steps", "episode_return"])
@@ -327,7 +350,7 @@ def report(args: Args) -> None:
                 f"| {env} | {'PPO' if agent == 'ppo' else 'CNAP ' + SAMPLER_TITLES[agent]} | {curve.returns.shape[0]} | "
                 f"{int(curve.steps[-1]):,} | {final.mean():.1f} +- {final.std():.1f} | "
                 f"{equal.mean():.1f} +- {equal.std():.1f} at {int(curve.steps[up_to_shortest][-1]):,} | {summary('greedy')} | "
-                f"{summary('sampled')} | {wall} | {curve.card} |"
+                f"{summary('sampled')} | {wall} | {format_phase_seconds(curve.phase_seconds)} | {curve.card} |"
             )
     lines += [""] + improvement_lines(curves)
     (args.results_dir / "mujoco.md").write_text("\n".join(lines) + "\n")

@@ -88,6 +88,9 @@ def test_corrupt_and_partial_checkpoints_fall_back_and_resume(tmp_path, referenc
     processes = [json.loads(line) for line in (run_dir / "processes.jsonl").read_text().splitlines()]
     assert [process["resumed_at_update"] for process in processes] == [0, good]
     assert processes[1]["device"] == jax.devices()[0].device_kind
+    for process in processes:
+        assert list(process["seconds"]) == ["compile", "initialize", "train", "evaluate"]
+        assert process["seconds"]["compile"] > 0 and process["seconds"]["train"] > 0 and min(process["seconds"].values()) >= 0
     assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
     # Nothing written is lost: the rejected steps were moved aside, byte for byte.
     set_aside = {path.name.split("-")[0]: path for path in (run_dir / "rejected_checkpoints").iterdir()}

@@ -22,7 +22,10 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path, load_exper
     write_run(runs / "humanoid-ppo", dataclasses.replace(lanes_config, agent=AgentConfig(), num_seeds=2), summary(7.0), updates=3)
     # PPO was resumed on another machine; the lanes run has no processes.jsonl (older run folders).
     (runs / "humanoid-ppo" / "processes.jsonl").write_text("".join(
-        json.dumps({"resumed_at_update": update, "device": device}) + "\n" for update, device in ((0, "cpu"), (1, "H200"), (2, "cpu"))))
+        json.dumps({"resumed_at_update": update, "device": device, **seconds}) + "\n" for update, device, seconds in (
+            (0, "cpu", {}),
+            (1, "H200", {"seconds": {"compile": 60.4, "initialize": 1.0, "train": 100.0, "evaluate": 20.0}}),
+            (2, "cpu", {"seconds": {"compile": 30.0, "initialize": 0.2, "train": 50.0, "evaluate": 9.6}}))))
 
     args = script.Args(command="report", figures=(5,), envs=("humanoid",), runs_dir=runs, results_dir=tmp_path / "results")
     assert script.selected_runs(args) == [("humanoid", "ppo"), ("humanoid", "lanes")]
@@ -41,9 +44,9 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path, load_exper
 
     script.report(args)
     table = (tmp_path / "results" / "mujoco.md").read_text()
-    assert "| humanoid | CNAP Learned-Gaussian | 2 | 4,096 | 27.0 +- 5.0 | 27.0 +- 5.0 at 4,096 | 101.0 +- 1.0 | 101.0 +- 1.0 | nan (4 lanes) | test card |" in table
+    assert "| humanoid | CNAP Learned-Gaussian | 2 | 4,096 | 27.0 +- 5.0 | 27.0 +- 5.0 at 4,096 | 101.0 +- 1.0 | 101.0 +- 1.0 | nan (4 lanes) | n/a | test card |" in table
     # PPO ran one update longer: at equal steps it is read at the lanes run's last update.
-    assert "| humanoid | PPO | 2 | 6,144 | 8.0 +- 5.0 | 7.0 +- 5.0 at 4,096 | 7.0 +- 1.0 | 7.0 +- 1.0 | nan | cpu + H200 |" in table
+    assert "| humanoid | PPO | 2 | 6,144 | 8.0 +- 5.0 | 7.0 +- 5.0 at 4,096 | 7.0 +- 1.0 | 7.0 +- 1.0 | nan | 90 / 151 / 30 | cpu + H200 |" in table
     # One row of panels, humanoid's: humanoidstandup has no runs here.
     assert matplotlib.image.imread(tmp_path / "results" / "figure5.png").shape[:2] == (385, 1760)
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from cnap_jax.config import preset
+from cnap_jax.progress import PhaseSeconds
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_lock import LOCK_FILE
 
@@ -25,6 +26,10 @@ def test_config_and_processes_read_back_as_written(tmp_path):
     assert [process["resumed_at_update"] for process in processes] == [0, 6]
     assert all(process["device"] == jax.devices()[0].device_kind for process in processes)
     assert list(processes[0]) == ["resumed_at_update", "jax", "device", "started"]
+    folder.record_process_seconds(PhaseSeconds(running={"initialize": 0.0, "train": 12.345}, compile_seconds=3.0, cache_hits=1))
+    first, last = folder.read_processes()
+    assert first == processes[0], "only this process's line, the last, changes"
+    assert last == {**processes[1], "seconds": {"compile": 3.0, "initialize": 0.0, "train": 12.3}, "cache_hits": 1}
 
 
 @pytest.mark.parametrize("lanes", [{}, {"uniform": np.array([0, 1]), "reuse_policy": np.array([2, 3])}], ids=["one-run", "lanes"])

@@ -1,9 +1,12 @@
-"""Phases say when they start and how long they took; durations read as a person would write them; compile_time counts compilation; use_compilation_cache keeps a cache already set."""
+"""Phases say when they start and how long they took; durations read as a person would write them; compile_time counts compilation, PhaseSeconds keeps it apart; use_compilation_cache keeps a cache already set."""
+
+import time
 
 import jax
 import jax.numpy as jnp
+import pytest
 
-from cnap_jax.progress import CompileTime, compile_time, format_duration, phase, use_compilation_cache
+from cnap_jax.progress import CompileTime, PhaseSeconds, compile_time, format_duration, phase, use_compilation_cache
 
 
 def test_phases_say_how_long_they_take(capsys):
@@ -28,6 +31,25 @@ def test_compile_time_sees_a_new_program_and_not_a_compiled_one():
 
 def test_compile_time_counts_overlapping_spans_once():
     assert CompileTime(spans=[(1.0, 3.0), (0.0, 2.0), (5.0, 6.0), (5.5, 5.75)]).seconds == 4.0
+
+
+def test_phase_seconds_keep_compilation_apart_and_count_a_phase_that_raises():
+    @jax.jit
+    def program(x):
+        return jnp.sin(x) * 3.0
+
+    phases = PhaseSeconds()
+    start = time.perf_counter()
+    with phases.timed("train"):
+        program(jnp.ones(5)).block_until_ready()
+    compiled = phases.compile_seconds
+    with pytest.raises(KeyboardInterrupt), phases.timed("train"):
+        time.sleep(0.2)
+        raise KeyboardInterrupt
+    wall = time.perf_counter() - start
+    assert compiled > 0 and phases.compile_seconds == compiled, "the second block made no program"
+    assert phases.running["train"] >= 0.2
+    assert phases.running["train"] + compiled == pytest.approx(wall, abs=0.01), "each second counts once: to the phase or to compiling"
 
 
 def test_use_compilation_cache_sets_a_folder_only_where_none_is_set(tmp_path):

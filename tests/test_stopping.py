@@ -9,6 +9,7 @@ import time
 import pytest
 
 from cnap_jax.cli import main
+from cnap_jax.runs.folder import RunFolder
 from cnap_jax.training.stopping import TIME_LIMIT_EXIT_CODE
 from tiny_runs import NUM_UPDATES, TINY_ARGS, assert_trees_equal, final_state, saved_steps
 
@@ -66,6 +67,8 @@ def test_a_time_limit_stops_with_a_checkpoint_and_the_resumed_run_equals_an_unin
     assert main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run", "--time-limit", "0"]) == TIME_LIMIT_EXIT_CODE
     assert capsys.readouterr().err.splitlines()[-1].startswith(f"stopped by the time limit after update 0 of {NUM_UPDATES}; ")
     assert saved_steps(run_dir) == [0]
+    stopped = RunFolder(run_dir).read_processes()[0]["seconds"]
+    assert "evaluate" not in stopped and stopped["compile"] > 0, "the stopped process recorded its seconds up to the stop"
     assert main(["--resume", str(run_dir)]) == 0
     assert_trees_equal(final_state(reference), final_state(run_dir))
     assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()

@@ -24,6 +24,7 @@ import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
 from cnap_jax.failures import write_atomically
+from cnap_jax.progress import PhaseSeconds
 from cnap_jax.runs.episodes import summarize
 from cnap_jax.runs.run_lock import LOCK_FILE, hold_run_folder
 from cnap_jax.training.checkpoints import CHECKPOINT_DIR, config_from_json, config_to_json, has_checkpoint
@@ -49,7 +50,7 @@ class RunFolder:
 
     @property
     def processes_path(self) -> Path:
-        """One JSON line per training process of the run: a run resumed on other machines says so."""
+        """One JSON line per training process of the run: a run resumed on other machines says so, and how each spent its seconds."""
         return self.path / "processes.jsonl"
 
     @property
@@ -121,6 +122,13 @@ class RunFolder:
                 "resumed_at_update": resumed_at_update, **_machine(),
                 "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             }) + "\n")
+
+    def record_process_seconds(self, phases: PhaseSeconds) -> None:
+        """Adds to this process's line of processes.jsonl (the last) its `seconds` by phase, with `compile` apart, and its `cache_hits`."""
+        processes = self.read_processes()
+        seconds = {"compile": phases.compile_seconds, **phases.running}
+        processes[-1] = {**processes[-1], "seconds": {name: round(value, 1) for name, value in seconds.items()}, "cache_hits": phases.cache_hits}
+        write_atomically(self.processes_path, "".join(json.dumps(process) + "\n" for process in processes))
 
     def read_processes(self) -> list[dict[str, Any]]:
         """The lines of processes.jsonl, oldest first; [] for a run folder from before that file."""

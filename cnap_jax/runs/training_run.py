@@ -10,7 +10,7 @@ import numpy as np
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.failures import close_all
-from cnap_jax.progress import phase
+from cnap_jax.progress import PhaseSeconds, phase
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries
 from cnap_jax.runs.folder import RunFolder
@@ -65,16 +65,21 @@ def train_run(
     layout = make_layout(trainer, keys, make_mesh(devices), parallel)
     checkpointer = RunCheckpointer(folder.path, config, settings)
     logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project)
+    phases = PhaseSeconds()
     try:
         with stop_requests(time_limit) as stop:
-            states = _initial_states(trainer, keys, layout, checkpointer, resume)
-            states, train_seconds = _train(trainer, states, layout, checkpointer, logger, stop)
-        returns = _evaluate(trainer, states)
+            with phases.timed("initialize"):
+                states = _initial_states(trainer, keys, layout, checkpointer, resume)
+            with phases.timed("train"):
+                states, train_seconds = _train(trainer, states, layout, checkpointer, logger, stop)
+        with phases.timed("evaluate"):
+            returns = _evaluate(trainer, states)
         logger.log_eval(returns, config.ppo.num_updates)
     except BaseException as error:
-        close_all((checkpointer.close, logger.close), error)
+        close_all((checkpointer.close, logger.close, lambda: folder.record_process_seconds(phases)), error)
         raise
     close_all((checkpointer.close, logger.close))
+    folder.record_process_seconds(phases)
 
     folder.write_eval(returns, config.seeds_by_sampler(), train_seconds, resumed_at_update)
     _plot_learning_curve(folder, config)
