@@ -1,4 +1,4 @@
-"""The registry of `cnap_jax.envs`: its names, `make_env`'s refusals, every env's shapes and dtypes, `register_env`.
+"""The registry of `cnap_jax.envs`: its names, `make_env`'s refusals, every env's shapes and dtypes, `register_env`, one trace per env.
 
 The envs are only traced here (jax.eval_shape): compiling an MJX env's reset and step takes
 25-80 s on a 2-core CPU. test_vector_env.py, test_mountaincar.py and test_mujoco_envs.py step
@@ -51,8 +51,27 @@ def test_shapes_dtypes_and_default_limit_by_tracing(name):
 
 
 def test_register_env_gives_a_name_another_builder(monkeypatch):
-    monkeypatch.setitem(envs._BUILDERS, "mountaincar", envs._BUILDERS["mountaincar"])  # Restored after the test.
+    monkeypatch.setitem(envs._BUILDERS, "mountaincar", envs._BUILDERS["mountaincar"])  # Restored after the test,
+    monkeypatch.setattr(envs, "_CORES", dict(envs._CORES))  # with the cores built so far.
     envs.register_env("mountaincar", lambda: dataclasses.replace(envs.mountaincar_core(), default_episode_length=5))
     assert envs.make_env("mountaincar", num_envs=2).episode_length == 5
     with pytest.raises(ValueError, match="Unknown environment 'cartpole'; valid names: mountaincar, swimmer"):
         envs.register_env("cartpole", envs.mountaincar_core)
+
+
+def test_every_env_of_a_name_shares_one_trace_of_its_physics(monkeypatch):
+    monkeypatch.setitem(envs._BUILDERS, "mountaincar", envs._BUILDERS["mountaincar"])
+    monkeypatch.setattr(envs, "_CORES", dict(envs._CORES))
+    traced = []
+    core = envs.mountaincar_core()
+
+    def step(inner, action):
+        traced.append(action.shape)
+        return core.step(inner, action)
+
+    envs.register_env("mountaincar", lambda: dataclasses.replace(core, step=step))
+    for num_envs in (2, 5):  # A training env and an evaluation env, say.
+        env = envs.make_env("mountaincar", num_envs)
+        state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+        jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((num_envs, 1), jnp.float32))
+    assert traced == [(1,)], "one trace of the unbatched step serves both batch sizes"

@@ -27,9 +27,12 @@ Typical use:
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from collections.abc import Callable
 from typing import Any
+
+import jax
 
 from cnap_jax.envs.core import Box, EnvCore
 from cnap_jax.envs.mountaincar import mountaincar_core
@@ -60,7 +63,8 @@ def _mujoco_builder(builder: str, *args: Any) -> Callable[[], EnvCore]:
     return lambda: _from_mujoco_envs(builder)(*args)
 
 
-# Builders run only in make_env: loading a model costs about a second, compiling it far more.
+# Builders run only in make_env, once per env and process (see `_core`): loading a model costs
+# about a second, tracing and compiling it far more.
 _BUILDERS: dict[str, Callable[[], EnvCore]] = {
     "mountaincar": mountaincar_core,
     "swimmer": _mujoco_builder("swimmer_core"),
@@ -95,6 +99,25 @@ def register_env(name: str, build: Callable[[], EnvCore]) -> None:
     """
     _check_name(name)
     _BUILDERS[name] = build
+    _CORES.pop(name, None)
+
+
+_CORES: dict[str, EnvCore] = {}
+"""The cores `make_env` has built in this process, by env name."""
+
+
+def _core(name: str) -> EnvCore:
+    """Env `name`'s core, built on first use, with `reset` and `step` under `jax.jit`.
+
+    Every VectorEnv of one env shares them, so a process traces one env's physics once per
+    shape of its state, not once per program: its initialization, training and evaluation
+    programs reuse the trace (MJX's step takes seconds to trace). XLA inlines the calls: on the
+    CPU, humanoid's programs compiled in the same time with them as without.
+    """
+    if name not in _CORES:
+        core = _BUILDERS[name]()
+        _CORES[name] = dataclasses.replace(core, reset=jax.jit(core.reset), step=jax.jit(core.step))
+    return _CORES[name]
 
 
 def make_env(name: str, num_envs: int, episode_length: int | None = None) -> VectorEnv:
@@ -118,7 +141,7 @@ def make_env(name: str, num_envs: int, episode_length: int | None = None) -> Vec
         raise ValueError(f"num_envs must be at least 1, got {num_envs}.")
     if episode_length is not None and episode_length < 1:
         raise ValueError(f"episode_length must be at least 1, got {episode_length}.")
-    core = _BUILDERS[name]()
+    core = _core(name)
     if episode_length is None:
         episode_length = core.default_episode_length
     return VectorEnv(name, num_envs, episode_length, core)
