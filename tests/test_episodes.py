@@ -1,9 +1,61 @@
-"""Episode summaries: one line per sampler of a lanes run, besides the overall one."""
+"""The final evaluation: every seed's and mode's first episodes in one program, as each would run alone, kept by the compilation cache; episode summaries per sampler of a lanes run."""
 
+import functools
+
+import jax
+import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from cnap_jax.config import AgentConfig, TrainConfig
-from cnap_jax.runs.episodes import format_summaries
+from cnap_jax.envs import make_env
+from cnap_jax.progress import compile_time
+from cnap_jax.runs.episodes import MODES, act, evaluate_seeds, format_summaries
+
+
+def one_seed_and_mode(agent, params, obs_stats, key, *, env, config, greedy):
+    """The returns `[E]` of one seed's first episodes in one mode, stepped alone: the reference for `evaluate_seeds`."""
+    reset_key, run_key = jax.random.split(key)
+    policy = functools.partial(act, agent, params, obs_stats, env=env, config=config, greedy=greedy)
+
+    def step(carry, step_key):
+        env_state, finished, returns = carry
+        env_state = env.step(env_state, policy(env_state.obs, step_key))
+        returns = jnp.where(finished, returns, returns + env_state.reward)
+        return (env_state, finished | env_state.terminated | env_state.truncated, returns), None
+
+    initial = (env.reset(reset_key), jnp.zeros(env.num_envs, bool), jnp.zeros(env.num_envs))
+    (_, _, returns), _ = jax.lax.scan(step, initial, jax.random.split(run_key, env.episode_length))
+    return returns
+
+
+@pytest.mark.parametrize("seeds, modes", [(2, tuple(MODES)), (1, ("sampled",))], ids=["2-seeds-both-modes", "1-seed-sampled"])
+def test_evaluation_returns_each_seed_and_mode_as_if_alone(reference_run, seeds, modes):
+    trainer, states = reference_run.trainer, reference_run.states
+    params, obs_stats = jax.tree.map(lambda leaf: leaf[:seeds], (states.params, states.obs_stats))
+    env = make_env("mountaincar", 3, 40)
+    keys = jax.random.split(jax.random.PRNGKey(5), seeds)
+    returns = evaluate_seeds(trainer.agent, params, obs_stats, keys, env=env, config=trainer.config, modes=modes)
+    assert list(returns) == list(modes)
+    for seed in range(seeds):
+        seed_params, seed_stats = jax.tree.map(lambda leaf, seed=seed: leaf[seed], (params, obs_stats))
+        for mode in modes:
+            alone = jax.jit(functools.partial(one_seed_and_mode, trainer.agent, env=env, config=trainer.config, greedy=MODES[mode]))
+            np.testing.assert_allclose(returns[mode][seed], alone(seed_params, seed_stats, keys[seed]), rtol=1e-6)
+    assert np.all(returns[modes[0]] != 0), "every episode was stepped"
+
+
+def test_the_evaluation_program_is_read_back_from_the_compilation_cache(reference_run, capsys):
+    trainer, states = reference_run.trainer, reference_run.states
+    env = make_env("mountaincar", 2, 12)
+    keys = jax.random.split(jax.random.PRNGKey(6), 2)
+    evaluate = functools.partial(evaluate_seeds, trainer.agent, states.params, states.obs_stats, keys, env=env, config=trainer.config, show_progress=True)
+    first = evaluate()
+    with compile_time() as clock:
+        again = evaluate()
+    assert clock.cache_hits == 1, "the program of a second process (a resumed run, the evaluate command) need not be compiled"
+    assert all(np.array_equal(first[mode], again[mode]) for mode in MODES)
+    assert "compiling the evaluation (2 episodes x 2 seed(s) x 2 mode(s))" in capsys.readouterr().err
 
 
 def test_summaries_split_a_lanes_run_by_sampler():

@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
 
+import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
-import tqdm
 
 from cnap_jax.agents import acting
 from cnap_jax.agents.networks import Agent, Params
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import VectorEnv
+from cnap_jax.envs.vector_env import EnvState
 from cnap_jax.progress import phase
 from cnap_jax.training.normalization import RunningMeanStd, normalize_observations
 from cnap_jax.training.seeds import vmap_seeds
@@ -36,41 +36,73 @@ def act(
     return acting.act(agent, params, obs, agent_key, sample_key, action_spec=env.action_spec, greedy=greedy).actions
 
 
-def evaluate(
+@flax.struct.dataclass
+class Evaluation:
+    """The envs of every seed and mode part way through their first episode, as one batch `[S * M * E]` (seed-major).
+
+    Attributes:
+      env_state: E envs per seed and mode, each seed's from its own reset, the same for every mode.
+      finished: `[S * M * E]` bool, the env's first episode has ended.
+      returns: `[S * M * E]` float32, the undiscounted return of that episode so far.
+    """
+
+    env_state: EnvState
+    finished: jax.Array
+    returns: jax.Array
+
+
+def start_evaluation(keys: jax.Array, *, env: VectorEnv, num_modes: int) -> tuple[Evaluation, jax.Array]:
+    """The evaluation of every seed `keys [S, 2]` and mode before its first step, and the key of each step and seed `[L, S, 2]`."""
+    reset_keys, run_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
+    env_state = vmap_seeds(env.reset)(reset_keys)  # [S, E, ...]
+    num_seeds = keys.shape[0]
+    batch = num_seeds * num_modes * env.num_envs
+    env_state = jax.tree.map(  # Shapes spelled out: MJX's states have leaves of size 0, which reshape(-1) cannot take.
+        lambda leaf: jnp.broadcast_to(leaf[:, None], (num_seeds, num_modes, *leaf.shape[1:])).reshape(batch, *leaf.shape[2:]),
+        env_state,
+    )
+    step_keys = jax.vmap(lambda key: jax.random.split(key, env.episode_length))(run_keys)  # [S, L, 2]
+    evaluation = Evaluation(env_state=env_state, finished=jnp.zeros(batch, bool), returns=jnp.zeros(batch, jnp.float32))
+    return evaluation, jnp.moveaxis(step_keys, 1, 0)
+
+
+def evaluation_step(
     agent: Agent,
     params: Params,
     obs_stats: RunningMeanStd,
-    key: jax.Array,
+    evaluation: Evaluation,
+    step_keys: jax.Array,
     *,
     env: VectorEnv,
     config: TrainConfig,
-    greedy: bool | jax.Array,
-    on_step: Callable[[np.ndarray], None] | None = None,
-) -> jax.Array:
-    """Undiscounted returns `[env.num_envs]` of the first episode of each env.
+    greedy: jax.Array,
+) -> Evaluation:
+    """Every seed's and mode's envs one step on, with statistics frozen.
 
-    Statistics are frozen during evaluation. The scan runs for the time limit, which
-    bounds every episode's length. `on_step`, if given, is called on the host with the index
-    of each step as it is taken (for a progress bar; it changes no result).
+    Args:
+      params, obs_stats: of every seed `[S, ...]`.
+      step_keys: the step's key of each seed `[S, 2]`; every mode uses the same ones.
+      greedy: `[M]` bool, each mode's `greedy`.
+
+    The physics runs on the whole batch `[S * M * E]` at once, and only the policy under
+    `vmap` over seeds and modes: vmap's batching of MJX's step under two more axes took
+    longer to trace than the step itself.
     """
-    reset_key, run_key = jax.random.split(key)
-    policy = functools.partial(act, agent, params, obs_stats, env=env, config=config, greedy=greedy)
+    num_seeds, num_modes = step_keys.shape[0], greedy.shape[0]
+    batch, obs_size = evaluation.env_state.obs.shape
+    obs = evaluation.env_state.obs.reshape(num_seeds, num_modes, batch // (num_seeds * num_modes), obs_size)
 
-    def step(carry, step_input):
-        step_key, index = step_input
-        if on_step is not None:
-            jax.debug.callback(on_step, index)
-        env_state, finished, returns = carry
-        env_state = env.step(env_state, policy(env_state.obs, step_key))
-        done = env_state.terminated | env_state.truncated
-        returns = jnp.where(finished, returns, returns + env_state.reward)
-        return (env_state, finished | done, returns), None
+    def seed_actions(seed_params, seed_stats, seed_obs, key):
+        def mode_actions(mode_greedy, mode_obs):
+            return act(agent, seed_params, seed_stats, mode_obs, key, env=env, config=config, greedy=mode_greedy)
 
-    env_state = env.reset(reset_key)
-    initial = (env_state, jnp.zeros(env.num_envs, bool), jnp.zeros(env.num_envs, jnp.float32))
-    step_inputs = (jax.random.split(run_key, env.episode_length), jnp.arange(env.episode_length))
-    (_, _, returns), _ = jax.lax.scan(step, initial, step_inputs)
-    return returns
+        return vmap_seeds(mode_actions)(greedy, seed_obs)
+
+    actions = vmap_seeds(seed_actions)(params, obs_stats, obs, step_keys)
+    env_state = env.step(evaluation.env_state, actions.reshape(batch, actions.shape[-1]))
+    done = env_state.terminated | env_state.truncated
+    returns = jnp.where(evaluation.finished, evaluation.returns, evaluation.returns + env_state.reward)
+    return Evaluation(env_state=env_state, finished=evaluation.finished | done, returns=returns)
 
 
 MODES = {"greedy": True, "sampled": False}
@@ -88,33 +120,35 @@ def evaluate_seeds(
     modes: tuple[str, ...] = tuple(MODES),
     show_progress: bool = False,
 ) -> dict[str, np.ndarray]:
-    """`evaluate` for every seed and mode in one compiled program.
+    """The undiscounted return of the first episode of each env, for every seed and mode, with statistics frozen.
+
+    One compiled program, without a host callback, so that JAX's persistent compilation
+    cache keeps it: its scan runs for the time limit, which bounds every episode's length.
 
     Args:
       params, obs_stats: of every seed `[S, ...]`.
       keys: one evaluation key per seed `[S, 2]`; every mode uses the same ones.
+      env: E envs, the episodes of each seed and mode.
       modes: names from `MODES`.
-      show_progress: show the compilation's seconds, then a progress bar over the steps.
+      show_progress: show the seconds of compiling and of evaluating while they run.
 
     Returns:
       mode -> undiscounted returns `[S, E]`.
     """
     greedy = jnp.array([MODES[mode] for mode in modes])
 
-    def advance(index: np.ndarray) -> None:
-        # Calls arrive per seed and mode, not always in order: the bar follows the furthest.
-        bar.update(max(0, int(np.max(index)) + 1 - bar.n))
+    @jax.jit
+    def program(params, obs_stats, keys):
+        step = functools.partial(evaluation_step, agent, params, obs_stats, env=env, config=config, greedy=greedy)
+        evaluation, step_keys = start_evaluation(keys, env=env, num_modes=len(modes))
+        evaluation, _ = jax.lax.scan(lambda state, key: (step(state, key), None), evaluation, step_keys)
+        return evaluation.returns.reshape(keys.shape[0], len(modes), env.num_envs)
 
-    def all_modes(p, stats, key):
-        on_step = advance if show_progress else None
-        return vmap_seeds(lambda g: evaluate(agent, p, stats, key, env=env, config=config, greedy=g, on_step=on_step))(greedy)
-
-    program = jax.jit(vmap_seeds(all_modes))
     if not show_progress:
         return _by_mode(jax.device_get(program(params, obs_stats, keys)), modes)
     with phase(f"compiling the evaluation ({env.num_envs} episodes x {keys.shape[0]} seed(s) x {len(modes)} mode(s))"):
         compiled = program.lower(params, obs_stats, keys).compile()
-    with tqdm.tqdm(total=env.episode_length, unit="step", desc="evaluate") as bar:
+    with phase(f"evaluating ({env.episode_length} steps)"):
         returns = jax.device_get(compiled(params, obs_stats, keys))
     return _by_mode(returns, modes)
 
