@@ -51,11 +51,14 @@ def test_the_evaluation_program_is_read_back_from_the_compilation_cache(referenc
     keys = jax.random.split(jax.random.PRNGKey(6), 2)
     evaluate = functools.partial(evaluate_seeds, trainer.agent, states.params, states.obs_stats, keys, env=env, config=trainer.config, show_progress=True)
     first = evaluate()
+    capsys.readouterr()
     with compile_time() as clock:
         again = evaluate()
     assert clock.cache_hits == 1, "the program of a second process (a resumed run, the evaluate command) need not be compiled"
     assert all(np.array_equal(first[mode], again[mode]) for mode in MODES)
-    assert "compiling the evaluation (2 episodes x 2 seed(s) x 2 mode(s))" in capsys.readouterr().err
+    printed = capsys.readouterr().err
+    assert "compiling the evaluation (2 episodes x 2 seed(s) x 2 mode(s))" in printed
+    assert "(the evaluation program came from the persistent compilation cache)" in printed
 
 
 def test_summaries_split_a_lanes_run_by_sampler():
