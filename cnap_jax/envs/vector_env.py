@@ -165,6 +165,9 @@ class VectorEnv:
     def step(self, state: EnvState, action: jax.Array) -> EnvState:
         """Steps all B envs once and resets those whose episode ended.
 
+        B is the state's: any batch of this env's states steps, as `runs.episodes` steps the
+        envs of several seeds and modes as one.
+
         Args:
             state: the current state.
             action: [B, D] float32; clipped to `action_spec` here, except by an env that
