@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import jax
 
@@ -108,6 +109,15 @@ def compile_time() -> Iterator[CompileTime]:
     finally:
         jax.monitoring.unregister_event_time_span_listener(on_span)
         jax.monitoring.unregister_event_listener(on_event)
+
+
+def compile_ahead(program: Any, args: tuple, label: str, name: str) -> Any:
+    """`program.lower(*args).compile()` (a jitted function's executable) as phase `label`, saying when the `name` program came from the persistent cache."""
+    with compile_time() as clock, phase(label):
+        compiled = program.lower(*args).compile()
+    if clock.cache_hits:
+        print(f"(the {name} program came from the persistent compilation cache)", file=sys.stderr)
+    return compiled
 
 
 @dataclasses.dataclass

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import sys
 
 import flax.struct
 import jax
@@ -15,7 +14,7 @@ from cnap_jax.agents.networks import Agent, Params
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import VectorEnv
 from cnap_jax.envs.vector_env import EnvState
-from cnap_jax.progress import compile_time, phase
+from cnap_jax.progress import compile_ahead, phase
 from cnap_jax.training.normalization import RunningMeanStd, normalize_observations
 from cnap_jax.training.seeds import vmap_seeds
 
@@ -148,10 +147,7 @@ def evaluate_seeds(
     if not show_progress:
         return _by_mode(jax.device_get(program(params, obs_stats, keys)), modes)
     label = f"compiling the evaluation ({env.num_envs} episodes x {keys.shape[0]} seed(s) x {len(modes)} mode(s))"
-    with compile_time() as clock, phase(label):
-        compiled = program.lower(params, obs_stats, keys).compile()
-    if clock.cache_hits:
-        print("(the evaluation program came from the persistent compilation cache)", file=sys.stderr)
+    compiled = compile_ahead(program, (params, obs_stats, keys), label, "evaluation")
     with phase(f"evaluating ({env.episode_length} steps)"):
         returns = jax.device_get(compiled(params, obs_stats, keys))
     return _by_mode(returns, modes)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import sys
 import time
 from collections.abc import Callable
 
@@ -15,7 +14,7 @@ import numpy as np
 import tqdm
 
 from cnap_jax.config import TrainConfig
-from cnap_jax.progress import compile_time, format_duration, phase
+from cnap_jax.progress import compile_ahead, format_duration
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.parallel import Layout
 from cnap_jax.training.records import TrainState
@@ -90,11 +89,7 @@ def compile_chunk(trainer: Trainer, states: TrainState, layout: Layout, chunk: i
         )
         return states, metrics, params_finite
 
-    with compile_time() as clock, phase(f"compiling the training program ({chunk} update(s) per chunk)"):
-        compiled = run_chunk.lower(states).compile()
-    if clock.cache_hits:
-        print("(the training program came from the persistent compilation cache)", file=sys.stderr)
-    return compiled
+    return compile_ahead(run_chunk, (states,), f"compiling the training program ({chunk} update(s) per chunk)", "training")
 
 
 def _estimate(config: TrainConfig, chunk: int, chunk_seconds: float, remaining_updates: int) -> str:
