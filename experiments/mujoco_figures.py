@@ -85,7 +85,7 @@ class Args:
     eval_episodes: int = 20
     """Evaluation episodes per seed after training."""
     sampler_lanes: bool = True
-    """Train an env's selected samplers (but expand-all, whose K differs) as lanes of one run."""
+    """Train an env's selected samplers (but expand-all, whose K differs) as lanes of one run (for a GPU; on a CPU, one run per sampler is faster)."""
     jobs: int = 1
     """Runs trained at once, each in its own process (on one GPU they share it)."""
     time_limit: float | None = None
