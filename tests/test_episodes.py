@@ -1,5 +1,6 @@
-"""The final evaluation: every seed's and mode's first episodes in one program, as each would run alone, kept by the compilation cache; episode summaries per sampler of a lanes run."""
+"""The final evaluation: every seed's and mode's first episodes in one program, as each would run alone, stepped no further once all have ended, kept by the compilation cache; episode summaries per sampler of a lanes run."""
 
+import dataclasses
 import functools
 
 import jax
@@ -7,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cnap_jax import envs
 from cnap_jax.config import AgentConfig, TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.progress import compile_time
@@ -43,6 +45,31 @@ def test_evaluation_returns_each_seed_and_mode_as_if_alone(reference_run, seeds,
             alone = jax.jit(functools.partial(one_seed_and_mode, trainer.agent, env=env, config=trainer.config, greedy=MODES[mode]))
             np.testing.assert_allclose(returns[mode][seed], alone(seed_params, seed_stats, keys[seed]), rtol=1e-6)
     assert np.all(returns[modes[0]] != 0), "every episode was stepped"
+
+
+def test_the_evaluation_steps_no_env_once_every_episode_has_ended(reference_run, monkeypatch):
+    trainer, states = reference_run.trainer, reference_run.states
+    monkeypatch.setitem(envs._BUILDERS, "mountaincar", envs._BUILDERS["mountaincar"])  # Restored after the test,
+    monkeypatch.setattr(envs, "_CORES", dict(envs._CORES))  # with the cores built so far.
+    core = envs.mountaincar_core()
+
+    def steps_taken(ends_at_once: bool) -> int:
+        """Calls of the physics' step in a 10-step evaluation whose episodes all end at the first step, or run on."""
+        calls = []
+
+        def step(inner, action):
+            jax.debug.callback(lambda: calls.append(1))
+            inner, obs, reward, terminated = core.step(inner, action)
+            return inner, obs, reward, terminated | ends_at_once
+
+        envs.register_env("mountaincar", lambda: dataclasses.replace(core, step=step))
+        keys = jax.random.split(jax.random.PRNGKey(7), 2)
+        evaluate_seeds(trainer.agent, states.params, states.obs_stats, keys, env=make_env("mountaincar", 2, 10), config=trainer.config)
+        return len(calls)
+
+    running_on = steps_taken(ends_at_once=False)
+    assert running_on > 0 and running_on % 10 == 0, "the episodes that run on are stepped for the whole time limit"
+    assert steps_taken(ends_at_once=True) == running_on // 10, "the episodes that all end are stepped once"
 
 
 def test_the_evaluation_program_is_read_back_from_the_compilation_cache(reference_run, capsys):

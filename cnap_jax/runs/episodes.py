@@ -123,7 +123,8 @@ def evaluate_seeds(
     """The undiscounted return of the first episode of each env, for every seed and mode, with statistics frozen.
 
     One compiled program, without a host callback, so that JAX's persistent compilation
-    cache keeps it: its scan runs for the time limit, which bounds every episode's length.
+    cache keeps it: its scan runs for the time limit, which bounds every episode's length, and
+    steps no env once every episode has ended (an evaluation where all fall early is short).
 
     Args:
       params, obs_stats: of every seed `[S, ...]`.
@@ -141,7 +142,13 @@ def evaluate_seeds(
     def program(params, obs_stats, keys):
         step = functools.partial(evaluation_step, agent, params, obs_stats, env=env, config=config, greedy=greedy)
         evaluation, step_keys = start_evaluation(keys, env=env, num_modes=len(modes))
-        evaluation, _ = jax.lax.scan(lambda state, key: (step(state, key), None), evaluation, step_keys)
+
+        def skip_once_ended(state, key):
+            # The rest of the time limit would change no return. On the CPU the scan with the
+            # step under this cond also compiled faster than without it (humanoid: 31-34 s against 41-43 s).
+            return jax.lax.cond(jnp.all(state.finished), lambda: state, lambda: step(state, key)), None
+
+        evaluation, _ = jax.lax.scan(skip_once_ended, evaluation, step_keys)
         return evaluation.returns.reshape(keys.shape[0], len(modes), env.num_envs)
 
     if not show_progress:
