@@ -155,7 +155,7 @@ def evaluate_seeds(
         return _by_mode(jax.device_get(program(params, obs_stats, keys)), modes)
     label = f"compiling the evaluation ({env.num_envs} episodes x {keys.shape[0]} seed(s) x {len(modes)} mode(s))"
     compiled = compile_ahead(program, (params, obs_stats, keys), label, "evaluation")
-    with phase(f"evaluating ({env.episode_length} steps)"):
+    with phase(f"evaluating (up to {env.episode_length} steps)"):
         returns = jax.device_get(compiled(params, obs_stats, keys))
     return _by_mode(returns, modes)
 
