@@ -123,3 +123,12 @@ def few_bootstrap_replications(monkeypatch):
 
     for name in ("mean", "iqm", "probability_of_improvement"):
         monkeypatch.setattr(stats, name, functools.partial(getattr(stats, name), reps=200))
+
+
+@pytest.fixture
+def env_registry(monkeypatch):
+    """Lets a test change `cnap_jax.envs`' builders with `register_env`: they and the cores built so far are restored after it."""
+    from cnap_jax import envs
+
+    monkeypatch.setattr(envs, "_BUILDERS", dict(envs._BUILDERS))
+    monkeypatch.setattr(envs, "_CORES", dict(envs._CORES))

@@ -50,18 +50,14 @@ def test_shapes_dtypes_and_default_limit_by_tracing(name):
     check_sizes_and_types(env, state, jax.eval_shape(env.step, state, action))
 
 
-def test_register_env_gives_a_name_another_builder(monkeypatch):
-    monkeypatch.setitem(envs._BUILDERS, "mountaincar", envs._BUILDERS["mountaincar"])  # Restored after the test,
-    monkeypatch.setattr(envs, "_CORES", dict(envs._CORES))  # with the cores built so far.
+def test_register_env_gives_a_name_another_builder(env_registry):
     envs.register_env("mountaincar", lambda: dataclasses.replace(envs.mountaincar_core(), default_episode_length=5))
     assert envs.make_env("mountaincar", num_envs=2).episode_length == 5
     with pytest.raises(ValueError, match="Unknown environment 'cartpole'; valid names: mountaincar, swimmer"):
         envs.register_env("cartpole", envs.mountaincar_core)
 
 
-def test_every_env_of_a_name_shares_one_trace_of_its_physics(monkeypatch):
-    monkeypatch.setitem(envs._BUILDERS, "mountaincar", envs._BUILDERS["mountaincar"])
-    monkeypatch.setattr(envs, "_CORES", dict(envs._CORES))
+def test_every_env_of_a_name_shares_one_trace_of_its_physics(env_registry):
     traced = []
     core = envs.mountaincar_core()
 

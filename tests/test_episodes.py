@@ -47,10 +47,8 @@ def test_evaluation_returns_each_seed_and_mode_as_if_alone(reference_run, seeds,
     assert np.all(returns[modes[0]] != 0), "every episode was stepped"
 
 
-def test_the_evaluation_steps_no_env_once_every_episode_has_ended(reference_run, monkeypatch):
+def test_the_evaluation_steps_no_env_once_every_episode_has_ended(reference_run, env_registry):
     trainer, states = reference_run.trainer, reference_run.states
-    monkeypatch.setitem(envs._BUILDERS, "mountaincar", envs._BUILDERS["mountaincar"])  # Restored after the test,
-    monkeypatch.setattr(envs, "_CORES", dict(envs._CORES))  # with the cores built so far.
     core = envs.mountaincar_core()
 
     def steps_taken(ends_at_once: bool) -> int:
