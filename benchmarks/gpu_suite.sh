@@ -36,7 +36,8 @@ bench() {  # bench NAME SECONDS ARGS...: a throughput.py run whose JSON joins re
 # figures train it: 5 seeds of one sampler, the four samplers x 5 seeds as lanes of one
 # program, 20 seeds of one sampler (results in lanes.jsonl). speed: the issue-27 goals' rates,
 # PPO beside CNAP d = 1 and d = 2 with the tree's matmuls at the platform's default and in bf16. flat: PPO and
-# CNAP d = 1, 2 with the optimizer leaf by leaf and on one flat vector (`ppo.flat_optimizer`).
+# CNAP d = 1, 2 with the optimizer leaf by leaf and on one flat vector (`ppo.flat_optimizer`). compile: the
+# seconds by phase (compilation apart) of one-update CLI runs of humanoid CNAP and PPO.
 part=${1:-all}
 if [ "$part" = all ] || [ "$part" = part1 ]; then
   bench ppo 200 --skip-brax --updates 3
@@ -74,6 +75,15 @@ if [ "$part" = flat ]; then
   done
   for flat in "" --flat-optimizer; do
     bench "cnap_d2${flat:+_flat}" 120 --agent cnap --executor "$EXECUTOR" --gnn-steps 2 --skip-brax --skip-physics --updates 1 $flat
+  done
+fi
+if [ "$part" = compile ]; then
+  # The goal row "compile of one humanoid CNAP training program": one update of the CLI per agent, CNAP first and
+  # PPO beside it, without the persistent cache; each run's processes.jsonl splits its seconds by phase.
+  for agent in cnap ppo; do
+    step "compile_$agent" 240 python3 -m cnap_jax.train --env humanoid --preset fast --agent "$agent" \
+      --total-steps 327680 --eval-episodes 16 --no-compilation-cache --out /tmp/gpu_suite_compile --name "$agent"
+    cp "/tmp/gpu_suite_compile/$agent/processes.jsonl" "$OUT/compile_${agent}_processes.jsonl" 2>/dev/null
   done
 fi
 cat "$OUT/results.jsonl" "$OUT/lanes.jsonl" >> "$OUT/suite.log" 2>/dev/null
