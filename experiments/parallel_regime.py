@@ -488,6 +488,13 @@ def comparison_tables(env: str, present: dict[str, Series], eval_episodes: int) 
     return lines, readings
 
 
+def shown_path(path: Path) -> str:
+    """`path` relative to the repository when it lies inside it, so that the report names no machine's folders."""
+    repository = EXPERIMENTS.parent
+    resolved = path.resolve()
+    return str(resolved.relative_to(repository)) if resolved.is_relative_to(repository) else str(path)
+
+
 def report(args: Args) -> None:
     """Writes the report and its figure from the run folders and Brax results that exist."""
     found = {}
@@ -498,7 +505,7 @@ def report(args: Args) -> None:
                 found[env, agent] = series
     lines = [
         "# CNAP in the massively parallel regime: ours and Brax's PPO on one GPU", "",
-        f"Runs from `{args.runs_dir}`. Our agents: the `fast` preset ({args.num_envs} envs x {args.unroll_length} steps per "
+        f"Runs from `{shown_path(args.runs_dir)}`. Our agents: the `fast` preset ({args.num_envs} envs x {args.unroll_length} steps per "
         "update), all seeds of an agent in one program (`jax.vmap`). Brax PPO: `brax.training.agents.ppo.train` with Brax's "
         "humanoid settings (batch 1024, unrolls of 10, 32 minibatches, 8 updates per batch, γ 0.97, reward scaling 0.1, "
         "lr 3e-4, entropy 1e-3, observation normalization, its default networks), one process per seed.", "",
