@@ -37,6 +37,9 @@ for entry in "$kept"/*; do
       for seed in "$entry"/seed_*.json; do
         if trained_here "$seed"; then cp -n "$seed" "$runs/$name/"; else echo "not carried: $seed (not trained on $card)"; fi
       done ;;
+    *-brax-seed*.*)  # a Brax seed's log, provenance or segments: they follow its seed_N.json
+      base=${name%%.*}
+      if trained_here "$kept/${base%-seed*}/seed_${base##*-seed}.json"; then cp -n "$entry" "$runs/"; else echo "not carried: $entry (not trained on $card)"; fi ;;
     *)
       unit=${name%%.*}
       if trained_here "$kept/$unit/processes.jsonl"; then
@@ -50,6 +53,6 @@ done
   python3 -c "import jax, brax, mujoco; print('jax', jax.__version__, jax.devices(), 'brax', brax.__version__, 'mujoco', mujoco.__version__)"; } > "$OUT/gpu.txt" 2>&1
 # shellcheck disable=SC2086  # ${2:-} is a list of arguments
 python3 experiments/parallel_regime.py train --time-limit "$seconds" --runs-dir "$runs" ${2:-} > "$OUT/train.log" 2>&1
-tar cz --exclude=checkpoints --exclude=rejected_checkpoints --exclude=params --exclude=jax_cache -C "$runs" . | split -b 15M - "$OUT/runs.tgz."
+tar cz --exclude=checkpoints --exclude=rejected_checkpoints --exclude=params --exclude=jax_cache --exclude=train.lock -C "$runs" . | split -b 15M - "$OUT/runs.tgz."
 ls -la "$OUT"
 tail -n 40 "$OUT/train.log"
