@@ -37,7 +37,7 @@ bench() {  # bench NAME SECONDS ARGS...: a throughput.py run whose JSON joins re
 # program, 20 seeds of one sampler (results in lanes.jsonl). speed: the issue-27 goals' rates,
 # PPO beside CNAP d = 1 and d = 2 with the tree's matmuls at the platform's default and in bf16. flat: PPO and
 # CNAP d = 1, 2 with the optimizer leaf by leaf and on one flat vector (`ppo.flat_optimizer`). compile: the
-# seconds by phase (compilation apart) of one-update CLI runs of humanoid CNAP and PPO.
+# seconds by phase (compilation apart) of one-update CLI runs of humanoid CNAP and PPO, then CNAP with GEMM autotuning off.
 part=${1:-all}
 if [ "$part" = all ] || [ "$part" = part1 ]; then
   bench ppo 200 --skip-brax --updates 3
@@ -80,10 +80,15 @@ fi
 if [ "$part" = compile ]; then
   # The goal row "compile of one humanoid CNAP training program": one update of the CLI per agent, CNAP first and
   # PPO beside it, without the persistent cache; each run's processes.jsonl splits its seconds by phase.
-  for agent in cnap ppo; do
-    step "compile_$agent" 240 python3 -m cnap_jax.train --env humanoid --preset fast --agent "$agent" \
-      --total-steps 327680 --eval-episodes 16 --no-compilation-cache --out /tmp/gpu_suite_compile --name "$agent"
-    cp "/tmp/gpu_suite_compile/$agent/processes.jsonl" "$OUT/compile_${agent}_processes.jsonl" 2>/dev/null
+  # Then CNAP once more with XLA's GEMM autotuning off: of a GPU compile it is the part that grows with the
+  # number of distinct matmul shapes, and the CPU compiles the env (one nested `step`) for most of the program
+  # (humanoid, jax 0.10.2: training program 46 s for CNAP, 40 s for PPO), so the tree is not the lever there.
+  for run in cnap ppo cnap_autotune0; do
+    flags=${XLA_FLAGS:-}
+    [ "$run" = cnap_autotune0 ] && flags="$flags --xla_gpu_autotune_level=0"
+    step "compile_$run" 240 env XLA_FLAGS="$flags" python3 -m cnap_jax.train --env humanoid --preset fast \
+      --agent "${run%_*}" --total-steps 327680 --eval-episodes 16 --no-compilation-cache --out /tmp/gpu_suite_compile --name "$run"
+    cp "/tmp/gpu_suite_compile/$run/processes.jsonl" "$OUT/compile_${run}_processes.jsonl" 2>/dev/null
   done
 fi
 cat "$OUT/results.jsonl" "$OUT/lanes.jsonl" >> "$OUT/suite.log" 2>/dev/null
