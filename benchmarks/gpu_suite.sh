@@ -81,8 +81,8 @@ if [ "$part" = compile ]; then
   # The goal row "compile of one humanoid CNAP training program": one update of the CLI per agent, CNAP first and
   # PPO beside it, without the persistent cache; each run's processes.jsonl splits its seconds by phase.
   # Then CNAP once more with XLA's GEMM autotuning off: of a GPU compile it is the part that grows with the
-  # number of distinct matmul shapes, and the CPU compiles the env (one nested `step`) for most of the program
-  # (humanoid, jax 0.10.2: training program 46 s for CNAP, 40 s for PPO), so the tree is not the lever there.
+  # number of distinct matmul shapes, while on the CPU the env is most of the program's compile (RESULTS.md,
+  # "What the humanoid CLI compiles").
   for run in cnap ppo cnap_autotune0; do
     flags=${XLA_FLAGS:-}
     [ "$run" = cnap_autotune0 ] && flags="$flags --xla_gpu_autotune_level=0"
