@@ -32,6 +32,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
@@ -170,12 +171,15 @@ def train(args: Args) -> None:
     run_commands(pending, args.runs_dir, args.jobs, args.time_limit)
 
 
-def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int = 1, time_limit: float | None = None) -> None:
+def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int = 1, time_limit: float | None = None,
+                 seconds_needed: Callable[[str], float] | None = None) -> None:
     """Runs each (name, command) line in its own process, `jobs` at a time, in order.
 
     Each appends its output to `runs_dir/NAME.log` and, when it exits, a line with its wall
     seconds and exit code to `NAME.segments.jsonl`. After `time_limit` seconds the running ones
-    are stopped and the rest are not started.
+    are stopped and the rest are not started. A command whose `seconds_needed(NAME)`, asked when
+    its turn comes, is more than the time left but fits a whole `time_limit` is passed over: it
+    waits for the next call, and the call ends sooner when nothing after it fits either.
     """
     runs_dir.mkdir(parents=True, exist_ok=True)
     pending = list(pending)
@@ -195,6 +199,11 @@ def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int
         out_of_time = deadline is not None and time.monotonic() > deadline
         while pending and len(running) < jobs and not out_of_time:
             name, command = pending.pop(0)
+            if deadline is not None and seconds_needed is not None:
+                needed, left = seconds_needed(name), deadline - time.monotonic()
+                if left < needed <= time_limit:
+                    print(f"not started {name}: needs ~{needed:.0f} s, {left:.0f} s left; it waits for the next call", flush=True)
+                    continue
             log = (runs_dir / f"{name}.log").open("a")
             print(f"start {name}: {' '.join(command)}", flush=True)
             running.append((name, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=environment), time.monotonic()))

@@ -14,8 +14,9 @@ same env steps.
 `train` runs the units in order, one at a time so that every wall-clock is measured alone on
 the GPU: per env our PPO, CNAP Manual-Gaussian, the Brax seeds, then CNAP Learned-Gaussian.
 Our runs stopped at `--time-limit` resume from their newest checkpoint when the command is
-repeated (with their compiled programs in `RUNS_DIR/jax_cache`); a Brax run cannot resume, so it
-does not start unless its estimated time fits before the limit. The samplers do not train as
+repeated (with their compiled programs in `RUNS_DIR/jax_cache`). A unit that cannot resume (a
+Brax run, or one of ours not yet begun) does not start unless its estimated time fits before
+the limit; the call then ends sooner, and the unit waits for the next one. The samplers do not train as
 lanes of one program (as `mujoco_figures.py` trains them): lanes share one wall-clock, which is what
 this comparison measures.
 
@@ -70,8 +71,9 @@ BRAX_EVALS = 16
 """Brax evaluations after its initial one, at most (fewer when they do not divide the updates)."""
 BRAX_ALLOWANCE_SECONDS = 150.0
 """A first Brax run's start-up, compilation and evaluations, on top of its training at the known rate."""
-EXIT_NO_TIME = 75
-"""Exit code of a Brax run that did not start because it would not end before `--not-after`."""
+OUR_ALLOWANCE_SECONDS = 90.0
+"""A new run of ours: start-up, compilation, checkpoints and the final evaluation, on top of its training at the known
+one-seed rate (the ninth session's 3-seed humanoid PPO took 167 s on an H200, 99 s of it not training; estimated 229 s)."""
 TRAIN_MODULE = [sys.executable, "-m", "cnap_jax.train"]
 
 
@@ -119,8 +121,6 @@ class Args:
     """Folder that receives the report and its figure."""
     brax_seed: int = 0
     """brax: the seed."""
-    not_after: float | None = None
-    """brax: Unix time by which the run must end; it does not start if its estimate ends later."""
 
 
 def updates_of(args: Args, env: str) -> int:
@@ -149,24 +149,27 @@ def unit_done(args: Args, env: str, agent: str, seed: int | None) -> bool:
     return RunFolder(args.runs_dir / MUJOCO.run_name(env, agent)).is_evaluated()
 
 
-def unit_command(args: Args, env: str, agent: str, seed: int | None, not_after: float | None) -> list[str] | None:
+def has_checkpoint(run_dir: Path) -> bool:
+    """Whether one of our runs can resume: a run stopped before its first checkpoint left nothing to resume from."""
+    return any(step.name.isdigit() for step in run_dir.glob("checkpoints/*"))
+
+
+def unit_command(args: Args, env: str, agent: str, seed: int | None) -> list[str] | None:
     """The command that trains, resumes or (for Brax) runs a unit; None when it is done."""
     if unit_done(args, env, agent, seed):
         return None
     if agent == "brax":
         return [sys.executable, str(Path(__file__).resolve()), "brax", "--envs", env, "--brax-seed", str(seed),
-                "--total-steps", str(updates_of(args, env) * args.num_envs * args.unroll_length),
+                "--total-steps", str(steps_per_seed(args, env)),
                 "--num-envs", str(args.num_envs), "--unroll-length", str(args.unroll_length),
-                "--eval-episodes", str(args.eval_episodes), "--runs-dir", str(args.runs_dir)] + (
-                    [] if not_after is None else ["--not-after", f"{not_after:.0f}"])
+                "--eval-episodes", str(args.eval_episodes), "--runs-dir", str(args.runs_dir)]
     run_dir = args.runs_dir / MUJOCO.run_name(env, agent)
-    if any(step.name.isdigit() for step in run_dir.glob("checkpoints/*")):
+    if has_checkpoint(run_dir):
         return TRAIN_MODULE + ["--resume", str(run_dir)]
-    # A run stopped before its first checkpoint left nothing to resume.
     shutil.rmtree(run_dir, ignore_errors=True)
     return TRAIN_MODULE + [
         "--env", env, "--preset", "fast", "--seeds", str(args.seeds),
-        "--total-steps", str(updates_of(args, env) * args.num_envs * args.unroll_length),
+        "--total-steps", str(steps_per_seed(args, env)),
         "--num-envs", str(args.num_envs), "--unroll-length", str(args.unroll_length),
         "--eval-episodes", str(args.eval_episodes), "--checkpoint-every", str(args.checkpoint_every),
         "--keep-checkpoints", "2", "--out", str(args.runs_dir), "--name", MUJOCO.run_name(env, agent),
@@ -177,38 +180,54 @@ def train(args: Args) -> None:
     """Trains every unfinished unit in order, one at a time, and records each command with the code's commit."""
     code = load_script(EXPERIMENTS / "mountaincar.py").code_version()
     args.runs_dir.mkdir(parents=True, exist_ok=True)
-    not_after = None if args.time_limit is None else time.time() + args.time_limit
-    pending = []
+    pending, unit_of = [], {}
     for env, agent, seed in units(args):
-        command = unit_command(args, env, agent, seed, not_after)
+        command = unit_command(args, env, agent, seed)
         if command is None:
             continue
         name = unit_name(env, agent, seed)
         pending.append((name, command))
-        rate = KNOWN_STEPS_PER_SECOND.get(agent, KNOWN_STEPS_PER_SECOND["manual_gaussian"])
-        steps = updates_of(args, env) * args.num_envs * args.unroll_length * (1 if seed is not None else args.seeds)
-        print(f"queued {name}: {steps:,} env steps, ~{steps / rate:.0f} s of training at the H100 humanoid rate", flush=True)
+        unit_of[name] = (env, agent, seed)
+        steps = unit_steps(args, env, seed)
+        print(f"queued {name}: {steps:,} env steps, ~{steps / known_rate(agent):.0f} s of training at the H100 humanoid rate",
+              flush=True)
         with (args.runs_dir / f"{name}.provenance.jsonl").open("a") as provenance:
             provenance.write(json.dumps({"queued": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                                          "command": command, "code": code}) + "\n")
-    MUJOCO.run_commands(pending, args.runs_dir, 1, args.time_limit)
+    MUJOCO.run_commands(pending, args.runs_dir, 1, args.time_limit, lambda name: seconds_needed(args, *unit_of[name]))
+
+
+def known_rate(agent: str) -> float:
+    return KNOWN_STEPS_PER_SECOND.get(agent, KNOWN_STEPS_PER_SECOND["manual_gaussian"])
+
+
+def steps_per_seed(args: Args, env: str) -> int:
+    return updates_of(args, env) * args.num_envs * args.unroll_length
+
+
+def unit_steps(args: Args, env: str, seed: int | None) -> int:
+    """Env steps a unit trains: one Brax seed's, or all seeds' of our run."""
+    return steps_per_seed(args, env) * (1 if seed is not None else args.seeds)
+
+
+def seconds_needed(args: Args, env: str, agent: str, seed: int | None) -> float:
+    """A unit's expected wall seconds from its start; 0 for our run that resumes, whose checkpoints keep what it trains."""
+    if agent == "brax":
+        return brax_seconds_needed(args, env)
+    if has_checkpoint(args.runs_dir / MUJOCO.run_name(env, agent)):
+        return 0.0
+    return unit_steps(args, env, seed) / known_rate(agent) + OUR_ALLOWANCE_SECONDS
 
 
 def brax_seconds_needed(args: Args, env: str) -> float:
     """A Brax run's expected wall seconds: the longest finished one of this env, else the known rate plus an allowance."""
     finished = [json.loads(path.read_text())["seconds"] for path in (args.runs_dir / f"{env}-brax").glob("seed_*.json")]
-    steps = updates_of(args, env) * args.num_envs * args.unroll_length
-    return max(finished) if finished else steps / KNOWN_STEPS_PER_SECOND["brax"] + BRAX_ALLOWANCE_SECONDS
+    return max(finished) if finished else steps_per_seed(args, env) / known_rate("brax") + BRAX_ALLOWANCE_SECONDS
 
 
 def train_brax(args: Args) -> None:
     """One seed of Brax's own PPO; writes `ENV-brax/seed_I.json` (each evaluation's return and training seconds) at its end."""
     env = args.envs[0]
-    needed = brax_seconds_needed(args, env)
-    if args.not_after is not None and time.time() + needed > args.not_after:
-        print(f"{env} Brax seed {args.brax_seed}: needs ~{needed:.0f} s, {args.not_after - time.time():.0f} s left; "
-              "it does not resume, so it waits for the next call", flush=True)
-        raise SystemExit(EXIT_NO_TIME)
     batch = args.num_envs * args.unroll_length
     brax_batch, remainder = divmod(batch, BRAX_SETTINGS["unroll_length"] * BRAX_SETTINGS["num_minibatches"])
     if remainder or brax_batch * BRAX_SETTINGS["num_minibatches"] % args.num_envs:

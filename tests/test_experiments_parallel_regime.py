@@ -84,16 +84,36 @@ def test_units_are_queued_in_order_and_resume_only_with_a_checkpoint(tmp_path, l
                          "humanoid-brax-seed2", "humanoid-learned_gaussian"]
     assert names[6] == "ant-ppo" and len(names) == 12
 
-    command = script.unit_command(args, "humanoid", "manual_gaussian", None, None)
+    command = script.unit_command(args, "humanoid", "manual_gaussian", None)
     assert command[command.index("--total-steps") + 1] == str(64 * 327_680)  # 20,971,520 env steps on humanoid.
     assert command[command.index("--seeds") + 1] == "3" and command[-4:] == ["--agent", "cnap", "--sampler", "manual_gaussian"]
     assert "--preset" in command and command[command.index("--preset") + 1] == "fast"
     (tmp_path / "humanoid-ppo" / "checkpoints" / "16").mkdir(parents=True)
-    assert script.unit_command(args, "humanoid", "ppo", None, None)[-2:] == ["--resume", str(tmp_path / "humanoid-ppo")]
-    brax = script.unit_command(args, "ant", "brax", 1, 1e9)
-    assert brax[brax.index("--brax-seed") + 1] == "1" and brax[-2:] == ["--not-after", "1000000000"]
+    assert script.unit_command(args, "humanoid", "ppo", None)[-2:] == ["--resume", str(tmp_path / "humanoid-ppo")]
+    brax = script.unit_command(args, "ant", "brax", 1)
+    assert brax[brax.index("--brax-seed") + 1] == "1"
     fabricate_brax(tmp_path, "ant", 1)
-    assert script.unit_command(args, "ant", "brax", 1, None) is None
+    assert script.unit_command(args, "ant", "brax", 1) is None
+
+
+def test_a_unit_that_cannot_resume_starts_only_if_its_estimate_fits(tmp_path, load_experiment):
+    script = load_experiment("parallel_regime")
+    args = script.Args(command="train", envs=("humanoid",), runs_dir=tmp_path)
+    # 3 x 20,971,520 env steps at 293k per second, plus the allowance; a Brax seed at 189k per second plus its own.
+    assert script.seconds_needed(args, "humanoid", "manual_gaussian", None) == pytest.approx(214.7 + 90, abs=0.1)
+    assert script.seconds_needed(args, "humanoid", "brax", 0) == pytest.approx(111.0 + 150, abs=0.1)
+    (tmp_path / "humanoid-manual_gaussian" / "checkpoints" / "16").mkdir(parents=True)
+    assert script.seconds_needed(args, "humanoid", "manual_gaussian", None) == 0.0
+    fabricate_brax(tmp_path, "humanoid", 0)
+    assert script.seconds_needed(args, "humanoid", "brax", 1) == 60.0  # The finished seed's seconds.
+
+    figures = load_experiment("mujoco_figures")
+    command = [sys.executable, "-c", "pass"]
+    needed = {"fits": 1.0, "waits": 99.5, "never_fits": 500.0}
+    figures.run_commands([(name, command) for name in needed], tmp_path / "runs", time_limit=100.0, seconds_needed=needed.get)
+    # After "fits" (and a second's poll) less than 99 s are left; a unit that fits no call at all starts when its turn comes.
+    assert sorted(path.name for path in (tmp_path / "runs").glob("*.segments.jsonl")) == [
+        "fits.segments.jsonl", "never_fits.segments.jsonl"]
 
 
 def test_train_does_not_import_rliable(tmp_path):
