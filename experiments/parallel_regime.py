@@ -166,6 +166,7 @@ def unit_command(args: Args, env: str, agent: str, seed: int | None) -> list[str
     run_dir = args.runs_dir / MUJOCO.run_name(env, agent)
     if has_checkpoint(run_dir):
         return TRAIN_MODULE + ["--resume", str(run_dir)]
+    # A run stopped before its first checkpoint left nothing to resume: it starts again.
     shutil.rmtree(run_dir, ignore_errors=True)
     return TRAIN_MODULE + [
         "--env", env, "--preset", "fast", "--seeds", str(args.seeds),
