@@ -43,6 +43,7 @@ import tyro
 
 from cnap_jax.config import preset
 from cnap_jax.runs.folder import RunFolder
+from cnap_jax.training.checkpoints import has_checkpoint
 from cnap_jax.training.chunked import chunk_size
 from cnap_jax.training.metrics_log import TENSORBOARD_DIR
 
@@ -149,11 +150,6 @@ def unit_done(args: Args, env: str, agent: str, seed: int | None) -> bool:
     return RunFolder(args.runs_dir / MUJOCO.run_name(env, agent)).is_evaluated()
 
 
-def has_checkpoint(run_dir: Path) -> bool:
-    """Whether one of our runs can resume: a run stopped before its first checkpoint left nothing to resume from."""
-    return any(step.name.isdigit() for step in run_dir.glob("checkpoints/*"))
-
-
 def unit_command(args: Args, env: str, agent: str, seed: int | None) -> list[str] | None:
     """The command that trains, resumes or (for Brax) runs a unit; None when it is done."""
     if unit_done(args, env, agent, seed):
@@ -199,10 +195,12 @@ def train(args: Args) -> None:
 
 
 def known_rate(agent: str) -> float:
+    """The agent's known one-seed env steps per second on the H100 (Learned-Gaussian's taken as Manual-Gaussian's)."""
     return KNOWN_STEPS_PER_SECOND.get(agent, KNOWN_STEPS_PER_SECOND["manual_gaussian"])
 
 
 def steps_per_seed(args: Args, env: str) -> int:
+    """Env steps each seed trains on `env`."""
     return updates_of(args, env) * args.num_envs * args.unroll_length
 
 
