@@ -7,10 +7,12 @@ observation statistics). `--resume RUN_DIR` continues a run from its newest good
 
 `eval.json` holds the `greedy` and `sampled` return summaries over all seeds (with
 `--lane-samplers` also `lanes`, the same per sampler), `train_seconds` (the training chunks
-of this process only) and `resumed_at_update` (the update this process started from; 0 for
-a new run), so a resumed run's `train_seconds` is not mistaken for the whole run's.
-`processes.jsonl` has a line per training process of the run (`resumed_at_update`,
-`device`, `jax`, `started`): a run resumed on other machines says so. When the process
+of this process only), `resumed_at_update` (the update this process started from; 0 for
+a new run), so a resumed run's `train_seconds` is not mistaken for the whole run's, and
+`jax`, `device` and `code` (the package's git commit, `+changes` if edited; `unknown` outside
+a checkout; see `cnap_jax.runs.provenance`). `processes.jsonl` has a line per training process
+of the run (`resumed_at_update`, `jax`, `device`, `code`, `started`): a run resumed on other
+machines or code says so. When the process
 ends, stopped or not, its line gets `seconds` (`compile`: tracing, lowering and compiling or
 reading programs from the cache; `initialize`, `train`, `evaluate`: each phase less its
 compilation) and `cache_hits`.

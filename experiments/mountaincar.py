@@ -20,7 +20,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -35,6 +34,7 @@ from cnap_jax.envs import make_env
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.progress import PhaseSeconds, use_compilation_cache
 from cnap_jax.runs.episodes import evaluate_seeds
+from cnap_jax.runs.provenance import code_version
 from cnap_jax.runs.trained import eval_keys, train_keys
 from cnap_jax.training.loop import jit_train_seeds, make_train
 from cnap_jax.training.seeds import vmap_seeds
@@ -305,17 +305,6 @@ def measure(variant: Variant, settings: Settings, pretrained: dict[tuple, Pretra
         training_seconds=phases.running["training"],
         evaluation_seconds=phases.running["evaluation"],
     )
-
-
-def code_version() -> str:
-    """`git`'s short commit of this checkout, `+changes` if its tracked files differ from it; `unknown` without git."""
-    def git(*command: str) -> str:
-        return subprocess.run(["git", *command], cwd=RESULTS.parent, capture_output=True, text=True, check=True).stdout.strip()
-
-    try:
-        return git("rev-parse", "--short", "HEAD") + ("+changes" if git("status", "--porcelain", "--untracked-files=no") else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def tree_leaves(variant: Variant) -> int:

@@ -43,6 +43,7 @@ import tyro
 
 from cnap_jax.config import preset
 from cnap_jax.runs.folder import RunFolder
+from cnap_jax.runs.provenance import code_version
 from cnap_jax.training.checkpoints import has_checkpoint
 from cnap_jax.training.chunked import chunk_size
 from cnap_jax.training.metrics_log import TENSORBOARD_DIR
@@ -175,7 +176,7 @@ def unit_command(args: Args, env: str, agent: str, seed: int | None) -> list[str
 
 def train(args: Args) -> None:
     """Trains every unfinished unit in order, one at a time, and records each command with the code's commit."""
-    code = load_script(EXPERIMENTS / "mountaincar.py").code_version()
+    code = code_version()
     args.runs_dir.mkdir(parents=True, exist_ok=True)
     pending, unit_of = [], {}
     for env, agent, seed in units(args):
@@ -263,7 +264,7 @@ def train_brax(args: Args) -> None:
                                                           "num_eval_envs": args.eval_episodes},
         "evals": points, "seconds": time.perf_counter() - started, "device": jax.devices()[0].device_kind,
         "jax": jax.__version__, "brax": brax.__version__, "command": " ".join([sys.executable, *sys.argv]),
-        "code": load_script(EXPERIMENTS / "mountaincar.py").code_version(),
+        "code": code_version(),
     }
     temporary = path.with_suffix(".tmp")
     temporary.write_text(json.dumps(result, indent=1))

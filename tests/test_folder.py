@@ -25,7 +25,7 @@ def test_config_and_processes_read_back_as_written(tmp_path):
     processes = folder.read_processes()
     assert [process["resumed_at_update"] for process in processes] == [0, 6]
     assert all(process["device"] == jax.devices()[0].device_kind for process in processes)
-    assert list(processes[0]) == ["resumed_at_update", "jax", "device", "started"]
+    assert list(processes[0]) == ["resumed_at_update", "jax", "device", "code", "started"]
     folder.record_process_seconds(PhaseSeconds(running={"initialize": 0.0, "train": 12.345}, compile_seconds=3.0, cache_hits=1))
     first, last = folder.read_processes()
     assert first == processes[0], "only this process's line, the last, changes"
@@ -40,7 +40,7 @@ def test_eval_json_summarizes_every_mode_and_lane(tmp_path, lanes):
     folder.write_eval(returns, lanes, train_seconds=1.5, resumed_at_update=4)
     evaluation = json.loads(folder.eval_path.read_text())
     assert folder.is_evaluated() and folder.read_eval() == evaluation
-    assert list(evaluation) == ["greedy", "sampled", *(["lanes"] if lanes else []), "train_seconds", "resumed_at_update", "jax", "device"]
+    assert list(evaluation) == ["greedy", "sampled", *(["lanes"] if lanes else []), "train_seconds", "resumed_at_update", "jax", "device", "code"]
     assert evaluation["greedy"] == {"mean": 3.5, "std": pytest.approx(np.arange(8.0).std()), "std_over_seeds": pytest.approx(np.std([0.5, 2.5, 4.5, 6.5])), "episodes": 8}
     if lanes:
         assert evaluation["lanes"]["reuse_policy"]["greedy"]["mean"] == 5.5

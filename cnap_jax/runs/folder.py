@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -26,14 +25,10 @@ from cnap_jax.config import TrainConfig
 from cnap_jax.failures import write_atomically
 from cnap_jax.progress import PhaseSeconds
 from cnap_jax.runs.episodes import summarize
+from cnap_jax.runs.provenance import machine
 from cnap_jax.runs.run_lock import LOCK_FILE, hold_run_folder
 from cnap_jax.training.checkpoints import CHECKPOINT_DIR, config_from_json, config_to_json, has_checkpoint
 from cnap_jax.training.metrics_log import METRICS_FILE, read_metrics
-
-
-def _machine() -> dict[str, str]:
-    """What this process trains with, as eval.json and processes.jsonl record it."""
-    return {"jax": jax.__version__, "device": jax.devices()[0].device_kind}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,7 +114,7 @@ class RunFolder:
         """Appends this process's line to processes.jsonl: the update it starts from (0: a new run), its machine and the time."""
         with self.processes_path.open("a") as processes:
             processes.write(json.dumps({
-                "resumed_at_update": resumed_at_update, **_machine(),
+                "resumed_at_update": resumed_at_update, **machine(),
                 "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             }) + "\n")
 
@@ -151,7 +146,7 @@ class RunFolder:
         evaluation = {
             **{mode: summarize(r) for mode, r in returns.items()},
             **({"lanes": lanes} if lanes else {}),
-            "train_seconds": train_seconds, "resumed_at_update": resumed_at_update, **_machine(),
+            "train_seconds": train_seconds, "resumed_at_update": resumed_at_update, **machine(),
         }
         write_atomically(self.eval_path, json.dumps(evaluation, indent=2))
 
