@@ -16,6 +16,7 @@ import logging
 import os
 import re
 import sys
+import tempfile
 import threading
 import warnings
 from collections.abc import Callable, Iterable, Iterator
@@ -85,8 +86,11 @@ def check_writable_folder(out: Path) -> None:
         existing = existing.parent
     if not existing.is_dir():
         raise ConfigError(f"--out {out}: {existing} is a file, not a folder; choose another --out.")
-    if not os.access(existing, os.W_OK):
-        raise ConfigError(f"--out {out}: {existing} cannot be written (a read-only file system or no permission); choose another --out.")
+    # A folder made and removed there: os.access says yes to root where a virtual file system (/proc) refuses new files.
+    try:
+        tempfile.TemporaryDirectory(dir=existing, prefix=".write-check-").cleanup()
+    except OSError as error:
+        raise ConfigError(f"--out {out}: {existing} cannot be written ({error.strerror or first_line(error)}); choose another --out.") from None
 
 
 def write_atomically(path: Path, text: str) -> None:

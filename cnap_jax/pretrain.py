@@ -1,6 +1,8 @@
 """`python -m cnap_jax.pretrain`: pretrains a value-iteration executor, measures it on held-out MDPs and saves it.
 
-The training and the measures are `cnap_jax.gnn_executor.imitation`.
+The training and the measures are `cnap_jax.gnn_executor.imitation`. The output folder is
+checked before training, so that a folder that cannot be written costs no training; an
+expected failure ends in one sentence (`cnap_jax.failures`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ import flax
 import jax
 import tyro
 
+from cnap_jax.config import ConfigError
+from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
 from cnap_jax.gnn_executor.imitation import PretrainConfig, evaluate, held_out_graphs, summarize, train
 from cnap_jax.gnn_executor.processor import save_executor
 
@@ -60,10 +64,20 @@ def main(config: PretrainConfig) -> dict:
     return manifest
 
 
-def command() -> None:
-    """The `cnap-pretrain` command: `main` with the settings of the command line."""
-    main(tyro.cli(PretrainConfig))
+def command(argv: list[str] | None = None) -> int:
+    """The `cnap-pretrain` command: `main` with the settings of the command line; returns the exit code."""
+    config = tyro.cli(PretrainConfig, args=argv, prog="python -m cnap_jax.pretrain")
+    with quiet_library_noise():
+        try:
+            check_writable_folder(config.out_dir)
+            main(config)
+        except ConfigError as error:
+            print(f"error: {error}", file=sys.stderr)
+            return 2
+        except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
+            return report(error, debug=False)
+    return 0
 
 
 if __name__ == "__main__":
-    command()
+    raise SystemExit(command())

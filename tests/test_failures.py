@@ -53,7 +53,7 @@ def test_a_read_only_out_is_refused_before_anything_runs(tmp_path, capsys):
     with mounted_tmpfs(tmp_path / "readonly", "ro,size=1m") as readonly:
         assert cli.main([*TINY_ARGS, "--out", str(readonly / "runs")]) == 2
     assert capsys.readouterr().err == (
-        f"error: --out {readonly / 'runs'}: {readonly} cannot be written (a read-only file system or no permission); "
+        f"error: --out {readonly / 'runs'}: {readonly} cannot be written (Read-only file system); "
         "choose another --out.\n"
     )
 

@@ -11,7 +11,7 @@ from cnap_jax.config import ConfigError
 from cnap_jax.gnn_executor.imitation import PretrainConfig, evaluate, held_out_graphs, summarize
 from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, load_executor, restore_executor
 from cnap_jax.gnn_executor.value_iteration import value_iteration
-from cnap_jax.pretrain import main
+from cnap_jax.pretrain import command, main
 
 TINY = dict(
     num_states=8,
@@ -93,3 +93,11 @@ def test_cartpole_tree_pretraining_takes_the_tree_s_size_and_ships_its_executor(
 @pytest.mark.slow  # 32 rollouts over the 1679-state tree.
 def test_cartpole_tree_executor_reproduces_its_manifest_metrics():
     assert_reproduces_manifest_metrics("cartpole_tree")
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_training(tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert command(["--out", str(blocker / "executor")]) == 2
+    assert capsys.readouterr().err == f"error: --out {blocker / 'executor'}: {blocker} is a file, not a folder; choose another --out.\n"
+    assert not list(tmp_path.glob("**/manifest.json"))
