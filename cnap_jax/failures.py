@@ -79,18 +79,18 @@ def _os_error_sentence(error: OSError) -> str:
     return sentences.get(error.errno, f"{path}: {error.strerror or first_line(error)}.")
 
 
-def check_writable_folder(out: Path) -> None:
-    """Raises ConfigError unless `out`, or the nearest folder above it that exists, is a writable folder."""
+def check_writable_folder(out: Path, flag: str = "--out") -> None:
+    """Raises ConfigError unless `out`, or the nearest folder above it that exists, is a writable folder; the message names it as `flag`."""
     existing = out.absolute()
     while not existing.exists():
         existing = existing.parent
     if not existing.is_dir():
-        raise ConfigError(f"--out {out}: {existing} is a file, not a folder; choose another --out.")
+        raise ConfigError(f"{flag} {out}: {existing} is a file, not a folder; choose another {flag}.")
     # A folder made and removed there: os.access says yes to root where a virtual file system (/proc) refuses new files.
     try:
         tempfile.TemporaryDirectory(dir=existing, prefix=".write-check-").cleanup()
     except OSError as error:
-        raise ConfigError(f"--out {out}: {existing} cannot be written ({error.strerror or first_line(error)}); choose another --out.") from None
+        raise ConfigError(f"{flag} {out}: {existing} cannot be written ({error.strerror or first_line(error)}); choose another {flag}.") from None
 
 
 def write_atomically(path: Path, text: str) -> None:

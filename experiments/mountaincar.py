@@ -19,18 +19,20 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, Union
+from typing import Annotated, Any, Literal, Union
 
 import jax
 import numpy as np
 import tyro
 
-from cnap_jax.config import TrainConfig, preset
+from cnap_jax.config import ConfigError, TrainConfig, preset
 from cnap_jax.envs import make_env
+from cnap_jax.failures import check_writable_folder, write_atomically
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.progress import PhaseSeconds, use_compilation_cache
 from cnap_jax.runs.episodes import evaluate_seeds
@@ -199,7 +201,7 @@ class Settings:
 class Measure(Settings):
     """Train and evaluate the rows missing from the store, adding each as it finishes."""
 
-    tables: tuple[str, ...] = ("1", "planning", "init", "2", "authors", "3", "5", "6")
+    tables: tuple[Literal["1", "planning", "init", "2", "authors", "3", "5", "6"], ...] = ("1", "planning", "init", "2", "authors", "3", "5", "6")
     """Tables whose rows to measure, in this order (1, planning, init, 2, authors, 3, 5, 6)."""
     max_tree_leaves: int | None = None
     """Skip CNAP variants whose expand-all tree has more leaves (bins^steps) than this; None runs all."""
@@ -322,6 +324,10 @@ def load_store(results_dir: Path) -> tuple[dict, dict[str, Row]]:
 
 
 def run_measure(args: Measure) -> None:
+    try:
+        check_writable_folder(args.results_dir, "--results-dir")
+    except ConfigError as error:
+        raise SystemExit(f"error: {error}") from None
     args.results_dir.mkdir(parents=True, exist_ok=True)
     store = args.results_dir / "mountaincar_rows.json"
     settings = dataclasses.asdict(Settings(args.seeds, args.eval_episodes, args.seed))
@@ -347,7 +353,7 @@ def run_measure(args: Measure) -> None:
                 continue
             # Re-read the store: another process may have added rows meanwhile.
             rows = {**load_store(args.results_dir)[1], variant.key: row}
-            store.write_text(json.dumps({"settings": settings, "rows": {k: dataclasses.asdict(v) for k, v in rows.items()}}, indent=1))
+            write_atomically(store, json.dumps({"settings": settings, "rows": {k: dataclasses.asdict(v) for k, v in rows.items()}}, indent=1))
             solved = solved_seeds(row.seed_means)
             print(f"{variant.key}: {row.mean:.2f} +- {row.std:.2f}, {solved}/{args.seeds} seeds solved, {row.seconds:.0f} s "
                   f"(compilation {row.compile_seconds:.0f} s with {row.cache_hits} cache hits, pre-training "
@@ -374,6 +380,9 @@ def write_report(args: Report) -> None:
     settings, rows = load_store(args.results_dir)
     if not rows:
         raise SystemExit(f"error: no rows in {args.results_dir / 'mountaincar_rows.json'}; run `measure` first.")
+    if settings["seeds"] < 2:
+        raise SystemExit(f"error: {args.results_dir / 'mountaincar_rows.json'} holds rows of 1 seed; the intervals need 2 or more: "
+                         "measure into another --results-dir with --seeds 2 or more.")
     seeds = {key: np.asarray(row.seed_means) for key, row in rows.items()}
 
     def improvement(variant: Variant, against: Variant) -> str:
@@ -451,14 +460,15 @@ def write_report(args: Report) -> None:
         lines.append(f"| {name(variant)} | {name(against)} | {question} | {improvement(variant, against)} "
                      f"| {solved_difference(variant, against)} |")
     lines.append("")
-    (args.results_dir / "mountaincar.md").write_text("\n".join(lines))
-    with (args.results_dir / "mountaincar_per_seed.csv").open("w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["row", "seed", "mean_return", "mean_training_return", "training_rollouts_reaching_goal", "largest_training_rollout_mean"])
-        for key, row in rows.items():
-            largest = authors_reading(row) if row.training_rollout_means else [float("nan")] * len(row.seed_means)
-            for seed, values in enumerate(zip(row.seed_means, row.training_means, row.training_goal_rollouts, largest)):
-                writer.writerow([key, seed, f"{values[0]:.4f}", f"{values[1]:.4f}", values[2], f"{values[3]:.4f}"])
+    per_seed = io.StringIO()
+    writer = csv.writer(per_seed)
+    writer.writerow(["row", "seed", "mean_return", "mean_training_return", "training_rollouts_reaching_goal", "largest_training_rollout_mean"])
+    for key, row in rows.items():
+        largest = authors_reading(row) if row.training_rollout_means else [float("nan")] * len(row.seed_means)
+        for seed, values in enumerate(zip(row.seed_means, row.training_means, row.training_goal_rollouts, largest)):
+            writer.writerow([key, seed, f"{values[0]:.4f}", f"{values[1]:.4f}", values[2], f"{values[3]:.4f}"])
+    write_atomically(args.results_dir / "mountaincar.md", "\n".join(lines))
+    write_atomically(args.results_dir / "mountaincar_per_seed.csv", per_seed.getvalue())
     print(f"wrote {args.results_dir / 'mountaincar.md'} ({len(rows)} rows)")
 
 

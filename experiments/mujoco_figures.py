@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import os
 import shutil
@@ -71,7 +72,7 @@ class Args:
 
     command: tyro.conf.Positional[Literal["train", "report", "figure", "improvement", "frames"]]
     """train: train (or resume) the runs; report: tables, curves and CSVs; figure: the figures from --curves; improvement: P(CNAP > PPO) from --curves; frames: the appendix's frames."""
-    figures: tuple[int, ...] = (4, 5)
+    figures: tuple[Literal[4, 5], ...] = (4, 5)
     """The paper's figures whose envs are used (4: Swimmer, HalfCheetah; 5: Humanoid, HumanoidStandup)."""
     envs: tuple[str, ...] = ()
     """Only these envs (default: all of --figures)."""
@@ -322,8 +323,16 @@ def selected_curves(args: Args) -> dict[tuple[str, str], Curve]:
 
 
 def report(args: Args) -> None:
-    """Writes the table, the per-seed curves CSV and the figures from the run folders that exist."""
-    args.results_dir.mkdir(parents=True, exist_ok=True)
+    """Writes the table, the per-seed curves CSV and the figures from the run folders that exist.
+
+    Nothing is written until all is computed, and nothing at all without a run to report, so
+    that a wrong --runs-dir or a failure midway leaves the earlier results whole.
+    """
+    from cnap_jax.failures import write_atomically
+
+    found = selected_curves(args)
+    if not found:
+        raise SystemExit(f"error: no run folder under {args.runs_dir} holds a logged update of the selected agents; nothing was written.")
     curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
     lines = ["# MuJoCo (Figures 4 and 5): ours", "",
              "Training return: per seed, the mean episode return over the last 10% of the updates; "
@@ -338,31 +347,32 @@ def report(args: Args) -> None:
              "processes from before they were recorded.", "",
              "| env | agent | seeds | env steps | training return | at equal steps | eval greedy | eval sampled | wall seconds | compile / train / evaluate s | card |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-    with (args.results_dir / "mujoco_curves.csv").open("w", newline="") as file:
-        writer = csv.writer(file)
-        writer.writerow(["env", "agent", "seed", "update", "env_steps", "episode_return"])
-        found = selected_curves(args)
-        shortest = {env: min(curve.updates[-1] for (run_env, _), curve in found.items() if run_env == env) for env, _ in found}
-        for (env, agent), curve in found.items():
-            curves[env, agent] = curve.steps, curve.returns
-            for seed in range(curve.returns.shape[0]):
-                for update, step, value in zip(curve.updates, curve.steps, curve.returns[seed]):
-                    writer.writerow([env, agent, seed, update, int(step), f"{value:.4f}"])
-            summary = lambda mode: (  # noqa: E731
-                f"{curve.evaluation[mode]['mean']:.1f} +- {curve.evaluation[mode]['std']:.1f}" if mode in curve.evaluation else "unfinished"
-            )
-            final = final_return(curve.returns)
-            up_to_shortest = curve.updates <= shortest[env]
-            equal = final_return(curve.returns[:, up_to_shortest])
-            wall = f"{curve.wall_seconds:.0f}" + (f" ({curve.lanes} lanes)" if curve.lanes > 1 else "")
-            lines.append(
-                f"| {env} | {'PPO' if agent == 'ppo' else 'CNAP ' + SAMPLER_TITLES[agent]} | {curve.returns.shape[0]} | "
-                f"{int(curve.steps[-1]):,} | {final.mean():.1f} +- {final.std():.1f} | "
-                f"{equal.mean():.1f} +- {equal.std():.1f} at {int(curve.steps[up_to_shortest][-1]):,} | {summary('greedy')} | "
-                f"{summary('sampled')} | {wall} | {format_phase_seconds(curve.phase_seconds)} | {curve.card} |"
-            )
+    table = io.StringIO()
+    writer = csv.writer(table)
+    writer.writerow(["env", "agent", "seed", "update", "env_steps", "episode_return"])
+    shortest = {env: min(curve.updates[-1] for (run_env, _), curve in found.items() if run_env == env) for env, _ in found}
+    for (env, agent), curve in found.items():
+        curves[env, agent] = curve.steps, curve.returns
+        for seed in range(curve.returns.shape[0]):
+            for update, step, value in zip(curve.updates, curve.steps, curve.returns[seed]):
+                writer.writerow([env, agent, seed, update, int(step), f"{value:.4f}"])
+        summary = lambda mode: (  # noqa: E731
+            f"{curve.evaluation[mode]['mean']:.1f} +- {curve.evaluation[mode]['std']:.1f}" if mode in curve.evaluation else "unfinished"
+        )
+        final = final_return(curve.returns)
+        up_to_shortest = curve.updates <= shortest[env]
+        equal = final_return(curve.returns[:, up_to_shortest])
+        wall = f"{curve.wall_seconds:.0f}" + (f" ({curve.lanes} lanes)" if curve.lanes > 1 else "")
+        lines.append(
+            f"| {env} | {'PPO' if agent == 'ppo' else 'CNAP ' + SAMPLER_TITLES[agent]} | {curve.returns.shape[0]} | "
+            f"{int(curve.steps[-1]):,} | {final.mean():.1f} +- {final.std():.1f} | "
+            f"{equal.mean():.1f} +- {equal.std():.1f} at {int(curve.steps[up_to_shortest][-1]):,} | {summary('greedy')} | "
+            f"{summary('sampled')} | {wall} | {format_phase_seconds(curve.phase_seconds)} | {curve.card} |"
+        )
     lines += [""] + improvement_lines(curves)
-    (args.results_dir / "mujoco.md").write_text("\n".join(lines) + "\n")
+    args.results_dir.mkdir(parents=True, exist_ok=True)
+    write_atomically(args.results_dir / "mujoco_curves.csv", table.getvalue())
+    write_atomically(args.results_dir / "mujoco.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     draw_figures(curves, args.results_dir)
 

@@ -42,6 +42,7 @@ import numpy as np
 import tyro
 
 from cnap_jax.config import preset
+from cnap_jax.failures import write_atomically
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.provenance import code_version
 from cnap_jax.training.checkpoints import has_checkpoint
@@ -515,13 +516,15 @@ def shown_path(path: Path) -> str:
 
 
 def report(args: Args) -> None:
-    """Writes the report and its figure from the run folders and Brax results that exist."""
+    """Writes the report and its figure from the run folders and Brax results that exist; nothing without one."""
     found = {}
     for env in args.envs:
         for agent in args.agents:
             series = brax_series(args, env) if agent == "brax" else our_series(args, env, agent)
             if series is not None:
                 found[env, agent] = series
+    if not found:
+        raise SystemExit(f"error: {args.runs_dir} holds no run or Brax result of the selected envs and agents; nothing was written.")
     lines = [
         "# CNAP in the massively parallel regime: ours and Brax's PPO on one GPU", "",
         f"Runs from `{shown_path(args.runs_dir)}`. Our agents: the `fast` preset ({args.num_envs} envs x {args.unroll_length} steps per "
@@ -557,7 +560,7 @@ def report(args: Args) -> None:
     lines += ["", "Ahead / behind: the interval of P(CNAP > PPO) lies above / below 0.5; not separable: it holds 0.5.",
               f"Not finished or not run: {', '.join(missing) if missing else 'none'}."]
     args.results_dir.mkdir(parents=True, exist_ok=True)
-    (args.results_dir / "parallel_regime.md").write_text("\n".join(lines) + "\n")
+    write_atomically(args.results_dir / "parallel_regime.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
     draw(found, args.results_dir / "parallel_regime.png")
 

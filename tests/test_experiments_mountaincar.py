@@ -1,6 +1,10 @@
 """`experiments/mountaincar.py`: its rows keep the keys of the committed stores and build their ablations."""
 
+import dataclasses
+import json
+
 import numpy as np
+import pytest
 
 
 def test_mountaincar_rows_keep_their_keys_and_build_their_ablations(load_experiment):
@@ -17,3 +21,18 @@ def test_mountaincar_rows_keep_their_keys_and_build_their_ablations(load_experim
     assert script.Variant("cnap_b", 10, preset="authors").ppo_reference == script.Variant("ppo", 10, preset="authors")
     row = script.Row(0.0, 0.0, [0.0, 1.0], [0.0, 0.0], [0, 0], 1.0, "cpu", training_rollout_means=[[-3.0, 2.0, float("nan")], [1.0, -1.0, 0.5]])
     np.testing.assert_array_equal(script.authors_reading(row), [2.0, 1.0])
+
+
+def test_measure_and_report_refuse_in_one_sentence_before_any_work(tmp_path, load_experiment):
+    script = load_experiment("mountaincar")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit, match=f"--results-dir {blocker / 'rows'}: {blocker} is a file, not a folder"):
+        script.run_measure(script.Measure(seeds=2, eval_episodes=1, tables=("1",), results_dir=blocker / "rows"))
+    row = script.Row(0.0, 0.0, [0.0], [0.0], [0], 1.0, "cpu")
+    store = tmp_path / "one_seed" / "mountaincar_rows.json"
+    store.parent.mkdir()
+    store.write_text(json.dumps({"settings": {"seeds": 1, "eval_episodes": 1, "seed": 0}, "rows": {"ppo/10/1": dataclasses.asdict(row)}}))
+    with pytest.raises(SystemExit, match="holds rows of 1 seed; the intervals need 2 or more"):
+        script.write_report(script.Report(results_dir=store.parent))
+    assert sorted(path.name for path in store.parent.iterdir()) == ["mountaincar_rows.json"]

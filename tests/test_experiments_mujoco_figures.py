@@ -5,6 +5,7 @@ import json
 
 import matplotlib.image
 import numpy as np
+import pytest
 
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import AgentConfig, TrainConfig
@@ -104,3 +105,15 @@ def test_the_figures_samplers_and_titles_are_the_registry_s(load_experiment):
     script = load_experiment("mujoco_figures")
     assert set(script.SAMPLERS) <= set(script.SAMPLER_TITLES) <= set(SAMPLERS)
     assert set(script.agents_of("swimmer")) - {"ppo"} <= set(script.SAMPLER_TITLES)
+
+
+def test_a_report_without_runs_writes_nothing_over_earlier_results(tmp_path, load_experiment):
+    script = load_experiment("mujoco_figures")
+    results = tmp_path / "results"
+    results.mkdir()
+    (results / "mujoco_curves.csv").write_text("earlier curves\n")
+    args = script.Args(command="report", runs_dir=tmp_path / "no_runs", results_dir=results)
+    with pytest.raises(SystemExit, match="nothing was written"):
+        script.report(args)
+    assert (results / "mujoco_curves.csv").read_text() == "earlier curves\n"
+    assert not (results / "mujoco.md").exists()

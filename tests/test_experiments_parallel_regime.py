@@ -173,6 +173,16 @@ def test_report_says_when_the_seconds_come_from_different_cards(tmp_path, load_e
     assert sentence not in sections["humanoid, at 81,920 env steps"]
 
 
+def test_a_report_without_runs_writes_nothing_over_the_earlier_report(tmp_path, load_experiment):
+    script = load_experiment("parallel_regime")
+    report = tmp_path / "results" / "parallel_regime.md"
+    report.parent.mkdir()
+    report.write_text("earlier report\n")
+    with pytest.raises(SystemExit, match="nothing was written"):
+        script.report(script.Args(command="report", envs=("humanoid",), runs_dir=tmp_path / "no_runs", results_dir=report.parent))
+    assert report.read_text() == "earlier report\n"
+
+
 @pytest.mark.slow
 def test_tiny_train_of_ours_and_brax_then_report(tmp_path):
     """Minutes on a CPU: PPO and Brax on humanoid, 2 seeds x 2 updates of 4 envs, through the command line."""
