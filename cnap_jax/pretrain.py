@@ -1,8 +1,9 @@
 """`python -m cnap_jax.pretrain`: pretrains a value-iteration executor, measures it on held-out MDPs and saves it.
 
 The training and the measures are `cnap_jax.gnn_executor.imitation`. The output folder is
-checked before training, so that a folder that cannot be written costs no training; an
-expected failure ends in one sentence (`cnap_jax.failures`).
+checked before training, so that a folder that cannot be written costs no training and an
+executor already there is not replaced without `--replace` (runs name their executor by its
+folder); an expected failure ends in one sentence (`cnap_jax.failures`).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import tyro
 from cnap_jax.config import ConfigError
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
 from cnap_jax.gnn_executor.imitation import PretrainConfig, evaluate, held_out_graphs, summarize, train
-from cnap_jax.gnn_executor.processor import save_executor
+from cnap_jax.gnn_executor.processor import ExecutorLoadError, restore_executor, save_executor
 
 
 def main(config: PretrainConfig) -> dict:
@@ -64,12 +65,24 @@ def main(config: PretrainConfig) -> dict:
     return manifest
 
 
+def holds_executor(directory: Path) -> bool:
+    """Whether `directory` holds an executor that loads (a missing or corrupt one is no loss to replace)."""
+    try:
+        restore_executor(directory.name, directory.parent)
+    except ExecutorLoadError:
+        return False
+    return True
+
+
 def command(argv: list[str] | None = None) -> int:
     """The `cnap-pretrain` command: `main` with the settings of the command line; returns the exit code."""
     config = tyro.cli(PretrainConfig, args=argv, prog="python -m cnap_jax.pretrain")
     with quiet_library_noise():
         try:
             check_writable_folder(config.out_dir)
+            if not config.replace and holds_executor(config.out_dir):
+                raise ConfigError(f"{config.out_dir} already holds an executor, which the runs trained with it read; "
+                                  "pass --replace to replace it, or choose another --out.")
             main(config)
         except ConfigError as error:
             print(f"error: {error}", file=sys.stderr)

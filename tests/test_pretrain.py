@@ -101,3 +101,11 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_training(tmp_
     assert command(["--out", str(blocker / "executor")]) == 2
     assert capsys.readouterr().err == f"error: --out {blocker / 'executor'}: {blocker} is a file, not a folder; choose another --out.\n"
     assert not list(tmp_path.glob("**/manifest.json"))
+
+
+def test_an_executor_in_the_output_folder_is_kept_unless_replace_is_given(pretrained, capsys):
+    root, manifest, _ = pretrained
+    assert command(["--out", str(root / "erdos_renyi")]) == 2
+    assert capsys.readouterr().err == (f"error: {root / 'erdos_renyi'} already holds an executor, which the runs trained with it read; "
+                                       "pass --replace to replace it, or choose another --out.\n")
+    assert load_executor("erdos_renyi", root)[1] == manifest
