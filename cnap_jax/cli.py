@@ -222,6 +222,8 @@ def new_run_dir(args: TrainArgs) -> Path:
 def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Trainer, Path, CheckpointSettings]:
     """The trainer, run folder (default: `new_run_dir(args)`) and checkpoint settings of a new run.
 
+    A folder left by a run killed before its first checkpoint is cleared and used.
+
     Raises:
       CheckpointError: the run folder holds something already (its lock file aside).
     """
@@ -229,6 +231,10 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
     trainer = trainer_for(config)
     run_dir = run_dir or new_run_dir(args)
     folder = RunFolder(run_dir)
+    if folder.checkpoints_path.exists() and not folder.has_checkpoint():
+        # Killed before it saved update 0 (SIGKILL skips the clean-up of _train_locked): there is nothing to keep.
+        print(f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew.")
+        folder.clear()
     if folder.checkpoints_path.exists():
         raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
     if folder.holds_files():

@@ -2,6 +2,7 @@
 
 import contextlib
 import dataclasses
+import errno
 import io
 import json
 import shutil
@@ -15,7 +16,8 @@ import tyro
 from cnap_jax import cli, evaluate, plot
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import ConfigError, preset
-from tiny_runs import NUM_UPDATES, folder_snapshot
+from cnap_jax.runs.folder import RunFolder
+from tiny_runs import NUM_UPDATES, TINY_ARGS, folder_snapshot
 
 
 @pytest.mark.parametrize("module", [cli, evaluate, plot], ids=["train", "evaluate", "plot"])
@@ -88,3 +90,28 @@ def test_cli_finishes_on_humanoid_with_two_seeds(tmp_path):
     completed = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert completed.returncode == 0, completed.stderr[-2000:]
     assert json.loads((tmp_path / "humanoid" / "eval.json").read_text())["greedy"]["episodes"] == 2
+
+
+def test_a_run_killed_before_its_first_checkpoint_is_started_anew_under_its_name(tmp_path, reference_run, capsys):
+    run_dir = tmp_path / "run"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    for name in ("config.json", "processes.jsonl"):
+        shutil.copy(reference_run.run_dir / name, run_dir / name)
+    capsys.readouterr()
+    assert cli.main(["--resume", str(run_dir)]) == 2
+    assert "is empty: the run stopped before its first checkpoint, so there is nothing to resume" in capsys.readouterr().err
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 0
+    assert f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew." in capsys.readouterr().out
+    assert len((run_dir / "processes.jsonl").read_text().splitlines()) == 1, "the killed process's line went with it"
+
+
+def test_a_failure_after_the_evaluation_leaves_a_run_that_resume_finishes(tmp_path, monkeypatch, capsys):
+    def full_disk(*_):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run" / "params"))
+
+    monkeypatch.setattr(RunFolder, "export_params", full_disk)
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 1
+    assert not (tmp_path / "run" / "eval.json").exists(), "eval.json marks a finished run: it comes last"
+    monkeypatch.undo()
+    assert cli.main(["--resume", str(tmp_path / "run")]) == 0
+    assert (tmp_path / "run" / "eval.json").exists() and (tmp_path / "run" / "params").is_dir()

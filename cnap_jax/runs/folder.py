@@ -81,6 +81,14 @@ class RunFolder:
         """Deletes the folder and all in it, if it exists: a new run that failed before it trained, so that its name is free again."""
         shutil.rmtree(self.path, ignore_errors=True)
 
+    def clear(self) -> None:
+        """Deletes all it holds but the lock file, which the process that clears it holds."""
+        for path in self.path.iterdir():
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.name != LOCK_FILE:
+                path.unlink()
+
     def lock(self) -> contextlib.AbstractContextManager[None]:
         """`hold_run_folder`: this process's exclusive lock on the folder for the duration of a block."""
         return hold_run_folder(self.path)

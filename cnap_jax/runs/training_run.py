@@ -81,9 +81,10 @@ def train_run(
     close_all((checkpointer.close, logger.close))
     folder.record_process_seconds(phases)
 
-    folder.write_eval(returns, config.seeds_by_sampler(), train_seconds, resumed_at_update)
-    _plot_learning_curve(folder, config)
+    # eval.json last: it marks the run finished, so a failure before it leaves a run that --resume completes.
     folder.export_params(states.params, states.obs_stats)
+    _plot_learning_curve(folder, config)
+    folder.write_eval(returns, config.seeds_by_sampler(), train_seconds, resumed_at_update)
     print(f"trained in {train_seconds:.1f} s; run folder: {folder.path}")
     return states, returns
 

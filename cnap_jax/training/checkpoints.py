@@ -299,8 +299,11 @@ def _restore_newest_usable(
                 # Else a live run's rotation removed it while it was read: not a fault of the step.
                 continue
             return dataclasses.replace(checkpoint, rejected=tuple(rejected))
+    if not rejected:
+        raise CheckpointError(f"{directory} is empty: the run stopped before its first checkpoint, so there is nothing to resume; "
+                              "start it again with the command that made it (under the same --name its folder is cleared).")
     reasons = "".join(f"\n  step {step}: {reason}" for step, reason in rejected)
-    raise CheckpointError(f"no usable checkpoint in {directory}{reasons or ' (it is empty)'}")
+    raise CheckpointError(f"no usable checkpoint in {directory}{reasons}")
 
 
 def has_checkpoint(run_dir: Path, after: int = -1) -> bool:
