@@ -326,6 +326,22 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
     return 0
 
 
+RESUME_FIELDS = (
+    "resume", "eval_episodes", "checkpoint_every", "keep_checkpoints", "devices", "parallel", "wandb", "wandb_project", "debug",
+    "time_limit", "compilation_cache",
+)
+"""TrainArgs fields that a resumed run reads; the others set up a new run."""
+
+
+def flags_ignored_on_resume(args: TrainArgs) -> list[str]:
+    """The flags given away from their defaults that `--resume` without `--env` does not read, as `--flag-name`."""
+    defaults = TrainArgs()
+    return [
+        "--" + field.name.replace("_", "-") for field in dataclasses.fields(TrainArgs)
+        if field.name not in RESUME_FIELDS and getattr(args, field.name) != getattr(defaults, field.name)
+    ]
+
+
 def check_arguments(args: TrainArgs) -> Path:
     """Checks what needs neither a trainer nor a compilation; returns the run folder to lock.
 
@@ -337,6 +353,9 @@ def check_arguments(args: TrainArgs) -> Path:
         if value is not None and value < 1:
             raise ConfigError(f"{flag} must be positive; got {value}.")
     if args.resume is not None:
+        if args.env is None and (ignored := flags_ignored_on_resume(args)):
+            raise ConfigError(f"{', '.join(ignored)} would be ignored: --resume alone keeps the run's settings; drop them, "
+                              "or add --env to check them against the run's.")
         if not args.resume.is_dir():
             raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
         return args.resume.absolute()

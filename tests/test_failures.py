@@ -86,6 +86,12 @@ def test_bad_paths_and_settings_stop_with_one_sentence(tmp_path, capsys, argumen
     assert capsys.readouterr().err == message(tmp_path)
 
 
+def test_settings_given_beside_resume_alone_are_refused_not_ignored(tmp_path, capsys):
+    assert cli.main(["--resume", str(tmp_path), "--seeds", "3", "--agent", "cnap"]) == 2
+    assert capsys.readouterr().err == ("error: --agent, --seeds would be ignored: --resume alone keeps the run's settings; drop them, "
+                                       "or add --env to check them against the run's.\n")
+
+
 @pytest.mark.parametrize(
     "module, failing", [(training_run, "make_layout"), (chunked, "compile_chunk")], ids=["before-initialization", "compiling-the-chunk"]
 )
