@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib.util
 import signal
 import sys
 import time
@@ -39,6 +40,7 @@ from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
+from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.progress import COMPILATION_CACHE_FOLDER, use_compilation_cache
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_lock import RunLocked
@@ -349,6 +351,8 @@ def check_arguments(args: TrainArgs) -> Path:
       ConfigError: a flag is invalid, or --out cannot hold a run folder.
       CheckpointError: --resume names no folder.
     """
+    if args.wandb and importlib.util.find_spec("wandb") is None:
+        raise ConfigError("--wandb needs the wandb package: pip install wandb, or drop --wandb.")
     for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
         if value is not None and value < 1:
             raise ConfigError(f"{flag} must be positive; got {value}.")
@@ -373,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
             # The processes of a multi-host run share the folder: the first holds it for all.
             with RunFolder(run_dir).lock() if jax.process_index() == 0 else contextlib.nullcontext():
                 return _train_locked(args, run_dir)
-        except (ConfigError, CheckpointError, RunLocked) as error:
+        except (ConfigError, CheckpointError, RunLocked, ExecutorLoadError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:

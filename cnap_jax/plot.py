@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import tyro
 
-from cnap_jax.failures import first_line
+from cnap_jax.config import ConfigError
+from cnap_jax.failures import check_writable_folder, first_line
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.training.checkpoints import CheckpointError
@@ -93,12 +94,20 @@ def curves_from_runs(
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(PlotArgs, args=argv, prog="python -m cnap_jax.plot")
     try:
+        if args.out.is_dir():
+            raise ConfigError(f"--out {args.out} is a folder; name the PNG to write, e.g. --out {args.out / 'learning_curves.png'}.")
+        check_writable_folder(args.out.parent)
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    try:
         curves, envs = curves_from_runs(list(args.run_dirs), list(args.labels) if args.labels else None, args.metric)
     except (OSError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     title = args.title if args.title is not None else ", ".join(envs)
     ylabel = "episode return" if args.metric == "train/episode_return" else args.metric
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     plot_learning_curves(curves, args.out, title=title, ylabel=ylabel)
     seeds = ", ".join(f"{label} ({values.shape[0]} seed(s))" for label, (_, values) in curves.items())
     print(f"wrote {args.out}: {seeds}")

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import platform
 import shlex
+import signal
 import sys
 import time
 from pathlib import Path
@@ -87,6 +88,9 @@ def command(argv: list[str] | None = None) -> int:
         except ConfigError as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
+        except KeyboardInterrupt:
+            print(f"interrupted; no executor was saved to {config.out_dir}.", file=sys.stderr)
+            return 128 + signal.SIGINT
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             return report(error, debug=False)
     return 0

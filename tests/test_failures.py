@@ -1,6 +1,7 @@
 """Each expected failure of `python -m cnap_jax.train` ends in one sentence, without a traceback."""
 
 import contextlib
+import importlib.util
 import os
 import subprocess
 import warnings
@@ -84,6 +85,23 @@ def test_bad_paths_and_settings_stop_with_one_sentence(tmp_path, capsys, argumen
     (tmp_path / "file").write_text("")
     assert cli.main([*TINY_ARGS, *arguments(tmp_path)]) == 2
     assert capsys.readouterr().err == message(tmp_path)
+
+
+def test_a_corrupt_executor_folder_is_one_sentence_and_leaves_no_run(tmp_path, capsys):
+    executor = tmp_path / "executor"
+    executor.mkdir()
+    (executor / "manifest.json").write_text('{"hidden": 50}')
+    assert cli.main([*TINY_ARGS, "--agent", "cnap", "--executor", str(executor), "--out", str(tmp_path / "runs")]) == 2
+    lines = problem_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and lines[0].startswith(f"error: The pretrained executor 'executor' in {executor} is missing or corrupt")
+    assert not list((tmp_path / "runs").glob("*"))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("wandb") is not None, reason="wandb is installed")
+def test_wandb_without_its_package_is_refused_before_the_run_starts(tmp_path, capsys):
+    assert cli.main([*TINY_ARGS, "--wandb", "--out", str(tmp_path)]) == 2
+    assert capsys.readouterr().err == "error: --wandb needs the wandb package: pip install wandb, or drop --wandb.\n"
+    assert not list(tmp_path.iterdir())
 
 
 def test_settings_given_beside_resume_alone_are_refused_not_ignored(tmp_path, capsys):
