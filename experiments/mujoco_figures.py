@@ -30,6 +30,7 @@ import io
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -169,11 +170,21 @@ def train(args: Args) -> None:
     """Trains every selected run that is not finished, `args.jobs` at a time."""
     pending = [(run_name(env, agent), command) for env, agent in selected_runs(args)
                if (command := train_command(args, env, agent)) is not None]
-    run_commands(pending, args.runs_dir, args.jobs, args.time_limit)
+    exit_if_failed(run_commands(pending, args.runs_dir, args.jobs, args.time_limit))
+
+
+STOPPED_EXITS = (0, 124, 143)
+"""Exit codes of a training process that did not fail: finished, stopped by its --time-limit, stopped by SIGTERM (resumable)."""
+
+
+def exit_if_failed(failed: list[str]) -> None:
+    """Ends the script with exit code 1, naming the runs that failed, if any did."""
+    if failed:
+        raise SystemExit(f"error: {', '.join(failed)} failed; each one's log says why (the lines above give its last).")
 
 
 def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int = 1, time_limit: float | None = None,
-                 seconds_needed: Callable[[str], float] | None = None) -> None:
+                 seconds_needed: Callable[[str], float] | None = None) -> list[str]:
     """Runs each (name, command) line in its own process, `jobs` at a time, in order.
 
     Each appends its output to `runs_dir/NAME.log` and, when it exits, a line with its wall
@@ -181,6 +192,10 @@ def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int
     are stopped and the rest are not started. A command whose `seconds_needed(NAME)`, asked when
     its turn comes, is more than the time left but fits a whole `time_limit` is passed over: it
     waits for the next call, and the call ends sooner when nothing after it fits either.
+
+    Returns:
+      The names of the commands that failed (an exit code not in `STOPPED_EXITS`), each of
+      whose log's last line was printed.
     """
     runs_dir.mkdir(parents=True, exist_ok=True)
     pending = list(pending)
@@ -196,6 +211,7 @@ def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int
         environment["XLA_PYTHON_CLIENT_MEM_FRACTION"] = f"{0.8 / jobs:.3f}"
     deadline = None if time_limit is None else time.monotonic() + time_limit
     running: list[tuple[str, subprocess.Popen, float]] = []
+    failed: list[str] = []
     while pending or running:
         out_of_time = deadline is not None and time.monotonic() > deadline
         while pending and len(running) < jobs and not out_of_time:
@@ -220,9 +236,14 @@ def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int
             running.remove(entry)
             seconds = time.monotonic() - started
             print(f"{name}: exit {process.returncode} after {seconds:.0f} s", flush=True)
+            if process.returncode not in STOPPED_EXITS and process.returncode != -signal.SIGTERM:
+                failed.append(name)
+                log_lines = (runs_dir / f"{name}.log").read_text(errors="replace").strip().splitlines() or ["(empty)"]
+                print(f"  {name} failed: {log_lines[-1]} ({runs_dir / f'{name}.log'})", flush=True)
             with (runs_dir / f"{name}.segments.jsonl").open("a") as segments:
                 segments.write(json.dumps({"seconds": round(seconds, 1), "exit": process.returncode}) + "\n")
         time.sleep(1)
+    return failed
 
 
 def final_return(returns: np.ndarray, fraction: float = 0.1) -> np.ndarray:

@@ -193,7 +193,7 @@ def train(args: Args) -> None:
         with (args.runs_dir / f"{name}.provenance.jsonl").open("a") as provenance:
             provenance.write(json.dumps({"queued": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                                          "command": command, "code": code}) + "\n")
-    MUJOCO.run_commands(pending, args.runs_dir, 1, args.time_limit, lambda name: seconds_needed(args, *unit_of[name]))
+    MUJOCO.exit_if_failed(MUJOCO.run_commands(pending, args.runs_dir, 1, args.time_limit, lambda name: seconds_needed(args, *unit_of[name])))
 
 
 def known_rate(agent: str) -> float:

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import sys
 
 import matplotlib.image
 import numpy as np
@@ -117,3 +118,13 @@ def test_a_report_without_runs_writes_nothing_over_earlier_results(tmp_path, loa
         script.report(args)
     assert (results / "mujoco_curves.csv").read_text() == "earlier curves\n"
     assert not (results / "mujoco.md").exists()
+
+
+def test_a_failed_training_process_is_named_with_its_last_log_line(tmp_path, load_experiment, capsys):
+    script = load_experiment("mujoco_figures")
+    fails = [sys.executable, "-c", "import sys; print('error: the disk is full.'); sys.exit(1)"]
+    stops = [sys.executable, "-c", "import sys; sys.exit(124)"]
+    assert script.run_commands([("fails", fails), ("stops", stops)], tmp_path, jobs=2) == ["fails"]
+    assert f"  fails failed: error: the disk is full. ({tmp_path / 'fails.log'})" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="fails failed"):
+        script.exit_if_failed(["fails"])
