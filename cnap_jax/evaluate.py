@@ -20,8 +20,9 @@ from pathlib import Path  # noqa: E402
 
 import tyro  # noqa: E402
 
+from cnap_jax.config import ConfigError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
-from cnap_jax.failures import quiet_library_noise, report  # noqa: E402
+from cnap_jax.failures import check_writable_file, quiet_library_noise, report  # noqa: E402
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402
 from cnap_jax.runs.trained import TrainedRun, eval_keys, load_run, record_seed_episode  # noqa: E402
 from cnap_jax.training.checkpoints import CheckpointError  # noqa: E402
@@ -67,9 +68,11 @@ def _record(run: TrainedRun, args: EvaluateArgs) -> None:
     frames = rendering.episode_frames(run.config.env, states, args.width, args.height)
     print(f"recorded one {'sampled' if args.sampled else 'greedy'} episode of seed 0: {len(frames)} frames, return {episode_return:.2f}")
     if args.video is not None:
+        args.video.parent.mkdir(parents=True, exist_ok=True)
         rendering.write_video(frames, args.video, args.fps)
         print(f"wrote {args.video}")
     if args.frames is not None:
+        args.frames.parent.mkdir(parents=True, exist_ok=True)
         rendering.write_frame_strip(frames, args.frames, episode_return=episode_return)
         print(f"wrote {args.frames}")
 
@@ -94,6 +97,13 @@ def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(EvaluateArgs, args=argv, prog="python -m cnap_jax.evaluate")
     if args.episodes < 1:
         print(f"error: episodes must be positive; got {args.episodes}.", file=sys.stderr)
+        return 2
+    try:
+        for flag, path, example in (("--video", args.video, "episode.mp4"), ("--frames", args.frames, "frames.png")):
+            if path is not None:
+                check_writable_file(path, flag, example)
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
         return 2
     with quiet_library_noise(args.debug):
         try:

@@ -79,18 +79,35 @@ def _os_error_sentence(error: OSError) -> str:
     return sentences.get(error.errno, f"{path}: {error.strerror or first_line(error)}.")
 
 
-def check_writable_folder(out: Path, flag: str = "--out") -> None:
-    """Raises ConfigError unless `out`, or the nearest folder above it that exists, is a writable folder; the message names it as `flag`."""
+def check_writable_folder(out: Path, flag: str = "--out", given: Path | None = None) -> None:
+    """Raises ConfigError unless `out`, or the nearest folder above it that exists, is a writable folder.
+
+    The message names `given` (default: `out`) as the value of `flag`.
+    """
+    given = out if given is None else given
     existing = out.absolute()
     while not existing.exists():
         existing = existing.parent
     if not existing.is_dir():
-        raise ConfigError(f"{flag} {out}: {existing} is a file, not a folder; choose another {flag}.")
+        raise ConfigError(f"{flag} {given}: {existing} is a file, not a folder; choose another {flag}.")
     # A folder made and removed there: os.access says yes to root where a virtual file system (/proc) refuses new files.
     try:
         tempfile.TemporaryDirectory(dir=existing, prefix=".write-check-").cleanup()
     except OSError as error:
-        raise ConfigError(f"{flag} {out}: {existing} cannot be written ({error.strerror or first_line(error)}); choose another {flag}.") from None
+        raise ConfigError(f"{flag} {given}: {existing} cannot be written ({error.strerror or first_line(error)}); choose another {flag}.") from None
+
+
+def check_writable_file(path: Path, flag: str, example: str) -> None:
+    """Raises ConfigError unless `path` names a file (not a folder) in a folder that exists or can be made and written.
+
+    Args:
+      path: the file a command will write.
+      flag: its command-line flag, for the message.
+      example: a file name to suggest when `path` is a folder.
+    """
+    if path.is_dir():
+        raise ConfigError(f"{flag} {path} is a folder; name the file to write, e.g. {flag} {path / example}.")
+    check_writable_folder(path.parent, flag, given=path)
 
 
 def write_atomically(path: Path, text: str) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 import tyro
 
 from cnap_jax.config import ConfigError
-from cnap_jax.failures import check_writable_folder, first_line
+from cnap_jax.failures import check_writable_file, first_line
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.training.checkpoints import CheckpointError
@@ -94,9 +94,7 @@ def curves_from_runs(
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(PlotArgs, args=argv, prog="python -m cnap_jax.plot")
     try:
-        if args.out.is_dir():
-            raise ConfigError(f"--out {args.out} is a folder; name the PNG to write, e.g. --out {args.out / 'learning_curves.png'}.")
-        check_writable_folder(args.out.parent)
+        check_writable_file(args.out, "--out", "learning_curves.png")
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

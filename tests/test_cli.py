@@ -119,4 +119,4 @@ def test_a_failure_after_the_evaluation_leaves_a_run_that_resume_finishes(tmp_pa
 
 def test_plot_refuses_a_folder_as_its_image_before_reading_runs(tmp_path, capsys):
     assert plot.main([str(tmp_path), "--out", str(tmp_path)]) == 2
-    assert capsys.readouterr().err == f"error: --out {tmp_path} is a folder; name the PNG to write, e.g. --out {tmp_path / 'learning_curves.png'}.\n"
+    assert capsys.readouterr().err == f"error: --out {tmp_path} is a folder; name the file to write, e.g. --out {tmp_path / 'learning_curves.png'}.\n"

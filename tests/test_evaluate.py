@@ -88,5 +88,14 @@ def test_evaluate_warns_about_a_corrupt_checkpoint_in_one_line(tmp_path, referen
 def test_evaluate_says_in_one_sentence_that_its_frames_cannot_be_written(reference_run, tmp_path, capsys):
     (tmp_path / "file").write_text("")
     strip = tmp_path / "file" / "frames.png"
-    assert evaluate.main([str(reference_run.run_dir), "--episodes", "1", "--frames", str(strip)]) == 1
-    assert problem_lines(capsys.readouterr().err) == [f"error: {strip}: a part of this path is a file, not a folder."]
+    assert evaluate.main([str(reference_run.run_dir), "--episodes", "1", "--frames", str(strip)]) == 2
+    captured = capsys.readouterr()
+    assert problem_lines(captured.err) == [f"error: --frames {strip}: {tmp_path / 'file'} is a file, not a folder; choose another --frames."]
+    assert captured.out == "", "refused before the evaluation"
+
+
+def test_evaluate_refuses_a_folder_as_its_frames_before_evaluating(tmp_path, reference_run, capsys):
+    assert evaluate.main([str(reference_run.run_dir), "--frames", str(tmp_path)]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == f"error: --frames {tmp_path} is a folder; name the file to write, e.g. --frames {tmp_path / 'frames.png'}.\n"
+    assert captured.out == "", "nothing was evaluated"
