@@ -23,6 +23,7 @@ import tyro  # noqa: E402
 from cnap_jax.config import ConfigError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
 from cnap_jax.failures import check_writable_file, quiet_library_noise, report  # noqa: E402
+from cnap_jax.gnn_executor.processor import ExecutorLoadError  # noqa: E402
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402
 from cnap_jax.runs.trained import TrainedRun, eval_keys, load_run, record_seed_episode  # noqa: E402
 from cnap_jax.training.checkpoints import CheckpointError  # noqa: E402
@@ -108,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     with quiet_library_noise(args.debug):
         try:
             evaluate_run(args)
-        except CheckpointError as error:
+        except (CheckpointError, ExecutorLoadError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         except rendering.RenderingUnavailable as error:

@@ -10,6 +10,7 @@ import pytest
 
 from cnap_jax.cli import main
 from cnap_jax.config import ENVS, PRESETS, preset
+from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.runs.trained import abstract_train_state, load_policy, load_run
 from cnap_jax.training import checkpoints
 from cnap_jax.training.checkpoints import (
@@ -155,3 +156,11 @@ def test_readers_pass_over_a_checkpoint_that_rotation_removes_while_it_is_read(t
         run = load_run(run_dir)
         load_policy(run_dir)
     assert run.step == newest - 2
+
+
+def test_a_missing_executor_is_the_runs_failure_not_each_checkpoints(reference_run):
+    def executor_gone(config):
+        raise ExecutorLoadError("The pretrained executor 'mine' in /gone is missing or corrupt; rebuild it.")
+
+    with pytest.raises(ExecutorLoadError, match="/gone is missing"):
+        restore_latest(reference_run.run_dir, executor_gone)

@@ -99,3 +99,17 @@ def test_evaluate_refuses_a_folder_as_its_frames_before_evaluating(tmp_path, ref
     captured = capsys.readouterr()
     assert captured.err == f"error: --frames {tmp_path} is a folder; name the file to write, e.g. --frames {tmp_path / 'frames.png'}.\n"
     assert captured.out == "", "nothing was evaluated"
+
+
+def test_evaluate_uses_a_finished_runs_params_when_no_checkpoint_is_usable(tmp_path, reference_run, capfd):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run.run_dir, run_dir)
+    for step in (run_dir / "checkpoints").iterdir():
+        (step / "meta" / "metadata").write_text('{"update": ')
+    capfd.readouterr()
+    assert evaluate.main([str(run_dir), "--episodes", "5"]) == 0
+    captured = capfd.readouterr()
+    lines = problem_lines(captured.err)
+    assert len(lines) == 1 and lines[0].startswith(f"warning: {run_dir}: no checkpoint is usable (") and lines[0].endswith("; using its final params/.")
+    greedy = json.loads((run_dir / "eval.json").read_text())["greedy"]
+    assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes x 2 seed(s)" in captured.out

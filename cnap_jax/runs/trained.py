@@ -21,9 +21,10 @@ import jax.numpy as jnp
 
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
+from cnap_jax.failures import first_line
 from cnap_jax.runs.episodes import act, record_episode
 from cnap_jax.runs.folder import RunFolder
-from cnap_jax.training.checkpoints import restore_latest
+from cnap_jax.training.checkpoints import CheckpointError, restore_latest
 from cnap_jax.training.loop import Trainer, make_train
 from cnap_jax.training.records import TrainState
 
@@ -89,19 +90,27 @@ def _load_final_params(folder: RunFolder) -> TrainedRun:
 
 
 def load_run(run_dir: Path | str) -> TrainedRun:
-    """Restores the newest good checkpoint of a run folder, or its final `params/` without `checkpoints/`.
+    """Restores the newest good checkpoint of a run folder, or its final `params/` without `checkpoints/` or without a usable one.
 
     Newer checkpoints that were unusable are warned about; one that a live run's rotation
     removes while it is read is passed over silently (see `restore_latest`).
 
     Raises:
-      CheckpointError: the folder has neither a usable checkpoint nor `params/`.
+      CheckpointError: the folder has no usable checkpoint, and no `params/` of a finished run.
+      ExecutorLoadError: the run's executor folder is missing or corrupt.
     """
     run_dir = Path(run_dir)
     folder = RunFolder(run_dir)
     if not folder.checkpoints_path.is_dir() and folder.params_path.is_dir():
         return _load_final_params(folder)
-    checkpoint = restore_latest(run_dir, abstract_train_state)
+    try:
+        checkpoint = restore_latest(run_dir, abstract_train_state)
+    except CheckpointError as error:
+        if not (folder.is_evaluated() and folder.params_path.is_dir()):
+            raise
+        # A finished run's params/ are its last update's: nothing is lost without the checkpoints.
+        warnings.warn(f"{run_dir}: no checkpoint is usable ({first_line(error)}); using its final params/.", stacklevel=2)
+        return _load_final_params(folder)
     for step, reason in checkpoint.rejected:
         warnings.warn(f"{run_dir}: checkpoint {step} is unusable ({reason}); using {checkpoint.step}.", stacklevel=2)
     state = checkpoint.state

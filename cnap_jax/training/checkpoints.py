@@ -33,7 +33,7 @@ import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
 from cnap_jax.failures import WriteFailed, first_line
-from cnap_jax.gnn_executor.processor import params_sha256
+from cnap_jax.gnn_executor.processor import ExecutorLoadError, params_sha256
 
 CHECKPOINT_DIR = "checkpoints"
 SET_ASIDE_DIR = "rejected_checkpoints"
@@ -291,8 +291,8 @@ def _restore_newest_usable(
         for step in sorted(manager.all_steps(), reverse=True):
             try:
                 checkpoint = _restore_step(manager, step, abstract_state, requested)
-            except CheckpointError:
-                raise
+            except (CheckpointError, ExecutorLoadError):
+                raise  # The run's, not the step's: every step would fail the same way.
             except Exception as error:  # noqa: BLE001 - whatever fails to read, the step is unusable.
                 if (directory / str(step)).exists():
                     rejected.append((step, f"{type(error).__name__}: {first_line(error)}"))
