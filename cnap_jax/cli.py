@@ -233,7 +233,7 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
     trainer = trainer_for(config)
     run_dir = run_dir or new_run_dir(args)
     folder = RunFolder(run_dir)
-    if folder.checkpoints_path.exists() and not folder.has_checkpoint():
+    if folder.config_path.exists() and not folder.has_checkpoint():
         # Killed before it saved update 0 (SIGKILL skips the clean-up of _train_locked): there is nothing to keep.
         print(f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew.")
         folder.clear()

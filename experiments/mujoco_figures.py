@@ -29,7 +29,6 @@ import dataclasses
 import io
 import json
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -146,10 +145,9 @@ def train_command(args: Args, env: str, agent: str) -> list[str] | None:
     if folder.is_evaluated():
         return None
     command = [sys.executable, "-m", "cnap_jax.train"]
-    if folder.checkpoints_path.exists():
+    if folder.has_checkpoint():
         return command + ["--resume", str(run_dir)]
-    # A run stopped before its first checkpoint left nothing to resume.
-    shutil.rmtree(run_dir, ignore_errors=True)
+    # A run stopped before its first checkpoint has nothing to resume: the CLI starts it anew under its name.
     if ROLLOUT_TRANSITIONS % args.num_envs:
         raise SystemExit(f"error: --num-envs must divide {ROLLOUT_TRANSITIONS}; got {args.num_envs}.")
     command += [

@@ -31,7 +31,6 @@ import dataclasses
 import importlib.util
 import json
 import math
-import shutil
 import struct
 import sys
 import time
@@ -164,8 +163,7 @@ def unit_command(args: Args, env: str, agent: str, seed: int | None) -> list[str
     run_dir = args.runs_dir / MUJOCO.run_name(env, agent)
     if has_checkpoint(run_dir):
         return TRAIN_MODULE + ["--resume", str(run_dir)]
-    # A run stopped before its first checkpoint left nothing to resume: it starts again.
-    shutil.rmtree(run_dir, ignore_errors=True)
+    # A run stopped before its first checkpoint has nothing to resume: the CLI starts it anew under its name.
     return TRAIN_MODULE + [
         "--env", env, "--preset", "fast", "--seeds", str(args.seeds),
         "--total-steps", str(steps_per_seed(args, env)),

@@ -92,14 +92,15 @@ def test_cli_finishes_on_humanoid_with_two_seeds(tmp_path):
     assert json.loads((tmp_path / "humanoid" / "eval.json").read_text())["greedy"]["episodes"] == 2
 
 
-def test_a_run_killed_before_its_first_checkpoint_is_started_anew_under_its_name(tmp_path, reference_run, capsys):
+@pytest.mark.parametrize("checkpoints_folder", [True, False], ids=["empty-checkpoints", "before-checkpoints"])
+def test_a_run_killed_before_its_first_checkpoint_is_started_anew_under_its_name(tmp_path, reference_run, capsys, checkpoints_folder):
     run_dir = tmp_path / "run"
-    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints").mkdir(parents=True) if checkpoints_folder else run_dir.mkdir()
     for name in ("config.json", "processes.jsonl"):
         shutil.copy(reference_run.run_dir / name, run_dir / name)
     capsys.readouterr()
     assert cli.main(["--resume", str(run_dir)]) == 2
-    assert "is empty: the run stopped before its first checkpoint, so there is nothing to resume" in capsys.readouterr().err
+    assert "stopped before its first checkpoint" in capsys.readouterr().err
     assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 0
     assert f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew." in capsys.readouterr().out
     assert len((run_dir / "processes.jsonl").read_text().splitlines()) == 1, "the killed process's line went with it"

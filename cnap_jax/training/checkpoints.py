@@ -273,7 +273,8 @@ def restore_latest(
     """
     directory = (Path(run_dir) / CHECKPOINT_DIR).absolute()
     if not directory.is_dir():
-        raise CheckpointError(f"{run_dir} has no {CHECKPOINT_DIR}/ folder; it is not a run folder of cnap_jax.train.")
+        raise CheckpointError(f"{run_dir} holds no {CHECKPOINT_DIR}/ folder: it is not a run folder of cnap_jax.train, or its "
+                              "run stopped before its first checkpoint (then start it again with the command that made it).")
     for attempt in range(_LISTING_ATTEMPTS):
         try:
             return _restore_newest_usable(directory, abstract_state, requested)
