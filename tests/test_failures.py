@@ -1,6 +1,7 @@
 """Each expected failure of `python -m cnap_jax.train` ends in one sentence, without a traceback."""
 
 import contextlib
+import errno
 import importlib.util
 import os
 import subprocess
@@ -143,3 +144,16 @@ def test_a_compilation_cache_entry_jax_cannot_read_is_one_line(capsys):
     assert capsys.readouterr().err.splitlines() == [
         f"warning: {jax_message}; the program is compiled instead, at every run until {folder} is deleted."]
     assert [str(warning.message) for warning in others] == ["another library's warning"]
+
+
+def test_a_metrics_log_that_cannot_open_closes_the_checkpointer_and_is_one_sentence(tmp_path, capsys, monkeypatch):
+    closed = []
+    monkeypatch.setattr(training_run.RunCheckpointer, "close", lambda self: closed.append(self.directory))
+
+    def unwritable(run_dir, *args):
+        raise PermissionError(errno.EACCES, "Permission denied", str(run_dir / "metrics.csv"))
+
+    monkeypatch.setattr(training_run, "RunLogger", unwritable)
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 1
+    assert problem_lines(capsys.readouterr().err) == [f"error: no permission to write {tmp_path / 'run' / 'metrics.csv'}; choose a writable place for it."]
+    assert closed == [tmp_path / "run" / "checkpoints"]

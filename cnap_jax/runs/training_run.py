@@ -64,7 +64,11 @@ def train_run(
     keys = train_keys(config)
     layout = make_layout(trainer, keys, make_mesh(devices), parallel)
     checkpointer = RunCheckpointer(folder.path, config, settings)
-    logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project)
+    try:
+        logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project)
+    except BaseException as error:
+        close_all((checkpointer.close,), error)
+        raise
     phases = PhaseSeconds()
     try:
         with stop_requests(time_limit) as stop:
