@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from cnap_jax.gnn_executor import processor as processor_module
 from cnap_jax.gnn_executor.graphs import dense_transitions, generate_mdp, graph_from_dense
 from cnap_jax.gnn_executor.processor import (
     SHIPPED_EXECUTORS,
@@ -130,6 +131,12 @@ def test_save_and_load_round_trip(tmp_path):
     jax.tree_util.tree_map(np.testing.assert_array_equal, restored, params)
     processor, _ = load_executor("mine", root=tmp_path)
     jax.tree_util.tree_map(np.testing.assert_array_equal, processor, processor_params_of(params))
+
+
+def test_a_corrupt_shipped_executor_is_rebuilt_where_it_is_read(tmp_path, monkeypatch):
+    monkeypatch.setattr(processor_module, "default_executor_root", lambda: tmp_path)
+    with pytest.raises(ExecutorLoadError, match=f"--out {tmp_path / 'binary'}`"):
+        load_executor("binary")
 
 
 def test_missing_or_corrupt_executor_says_how_to_rebuild(tmp_path):

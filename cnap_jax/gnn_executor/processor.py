@@ -303,8 +303,7 @@ def restore_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
         rebuild = pretrain_command(name)
     else:
         rebuild = f"python -m cnap_jax.pretrain --graph {'|'.join(SHIPPED_EXECUTORS)}"
-    if root is not None:
-        rebuild += f" --out {directory}"
+    rebuild += f" --out {directory}"  # Without it the command writes to ./executors, not where this one is read from.
     try:
         manifest = json.loads((directory / MANIFEST_FILE).read_text())
         hidden = manifest["hidden"]
