@@ -36,6 +36,7 @@ from typing import Annotated
 import jax
 import tyro
 
+from cnap_jax.agents.factory import executor_checksum
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset
 from cnap_jax.executors import SHIPPED_EXECUTORS
@@ -252,18 +253,20 @@ def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, 
     requested = config_from_args(args) if args.env is not None else None
     run_dir = args.resume.absolute()
     checkpoint = restore_latest(run_dir, abstract_train_state, requested)
+    config = checkpoint.config
+    if args.eval_episodes is not None:
+        config = dataclasses.replace(config, eval_episodes=args.eval_episodes)
+    trainer = trainer_for(config)
+    RunFolder(run_dir).check_executor(executor_checksum(trainer.agent))  # Before anything in the folder moves.
     if checkpoint.rejected:
         moved = set_aside(run_dir, [step for step, _ in checkpoint.rejected])
         for (step, reason), path in zip(checkpoint.rejected, moved):
             print(f"warning: checkpoint {step} is unusable ({reason}); moved to {path}.", file=sys.stderr)
-    config = checkpoint.config
-    if args.eval_episodes is not None:
-        config = dataclasses.replace(config, eval_episodes=args.eval_episodes)
     settings = CheckpointSettings(
         every=args.checkpoint_every or checkpoint.settings.every,
         keep=args.keep_checkpoints or checkpoint.settings.keep,
     )
-    return trainer_for(config), run_dir, settings, checkpoint
+    return trainer, run_dir, settings, checkpoint
 
 
 def _print_header(trainer: Trainer, args: TrainArgs) -> None:

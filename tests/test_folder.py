@@ -10,6 +10,7 @@ from cnap_jax.config import preset
 from cnap_jax.progress import PhaseSeconds
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_lock import LOCK_FILE
+from cnap_jax.training.checkpoints import CheckpointError
 
 
 def test_config_and_processes_read_back_as_written(tmp_path):
@@ -66,3 +67,16 @@ def test_final_params_read_back_as_exported(tmp_path):
     restored_params, restored_obs_stats = folder.read_params(*abstract)
     np.testing.assert_array_equal(restored_params["dense"], params["dense"])
     np.testing.assert_array_equal(restored_obs_stats["mean"], obs_stats["mean"])
+
+
+def test_a_run_refuses_an_executor_other_than_the_one_it_trained_with(tmp_path):
+    folder = RunFolder(tmp_path)
+    folder.write_config(preset("mountaincar"))
+    folder.check_executor("anything")  # A run from before the checksum was recorded passes.
+    folder.record_process(0, "a" * 64)
+    folder.record_process(4)
+    assert folder.read_processes()[0]["executor_sha256"] == "a" * 64 and "executor_sha256" not in folder.read_processes()[1]
+    folder.check_executor("a" * 64)
+    with pytest.raises(CheckpointError, match=r"was trained with another executor than its config's \(erdos_renyi\) holds now "
+                                              r"\(checksum aaaaaaaaaaaa\.\.\., now bbbbbbbbbbbb\.\.\.\); put that executor back"):
+        folder.check_executor("b" * 64)

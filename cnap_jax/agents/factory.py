@@ -1,4 +1,4 @@
-"""`make_agent(config, action_dim)`: the agent that a training configuration names."""
+"""`make_agent(config, action_dim)`: the agent that a training configuration names; `executor_checksum` of its frozen executor."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from cnap_jax.agents.networks import Agent, BaselineAgent
 from cnap_jax.agents.samplers import SAMPLERS, tree_width
 from cnap_jax.config import ConfigError, TrainConfig
 from cnap_jax.executors import SHIPPED_EXECUTORS
-from cnap_jax.gnn_executor.processor import load_executor
+from cnap_jax.gnn_executor.processor import load_executor, params_sha256
 
 
 def make_agent(config: TrainConfig, action_dim: int) -> Agent:
@@ -69,3 +69,8 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
         transition_sigma=agent.transition_sigma,
         tree_precision=None if agent.tree_precision == "default" else agent.tree_precision,
     )
+
+
+def executor_checksum(agent: Agent) -> str | None:
+    """`params_sha256` of the agent's frozen processor, which run folders record; None for an agent without one."""
+    return params_sha256(agent.processor_params) if isinstance(agent, CNAPAgent) else None

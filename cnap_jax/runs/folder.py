@@ -27,7 +27,7 @@ from cnap_jax.progress import PhaseSeconds
 from cnap_jax.runs.episodes import summarize
 from cnap_jax.runs.provenance import machine
 from cnap_jax.runs.run_lock import LOCK_FILE, hold_run_folder
-from cnap_jax.training.checkpoints import CHECKPOINT_DIR, config_from_json, config_to_json, has_checkpoint
+from cnap_jax.training.checkpoints import CHECKPOINT_DIR, CheckpointError, config_from_json, config_to_json, has_checkpoint
 from cnap_jax.training.metrics_log import METRICS_FILE, read_metrics
 
 
@@ -118,13 +118,30 @@ class RunFolder:
         """
         return config_from_json(json.loads(self.config_path.read_text()))
 
-    def record_process(self, resumed_at_update: int) -> None:
-        """Appends this process's line to processes.jsonl: the update it starts from (0: a new run), its machine and the time."""
+    def record_process(self, resumed_at_update: int, executor_sha256: str | None = None) -> None:
+        """Appends this process's line to processes.jsonl: the update it starts from (0: a new run), its machine, the time
+        and, for CNAP, the checksum of the frozen executor it trains with (`executor_checksum`)."""
         with self.processes_path.open("a") as processes:
             processes.write(json.dumps({
                 "resumed_at_update": resumed_at_update, **machine(),
                 "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                **({"executor_sha256": executor_sha256} if executor_sha256 is not None else {}),
             }) + "\n")
+
+    def check_executor(self, executor_sha256: str | None) -> None:
+        """Raises CheckpointError if the run trained with another executor than the one of checksum `executor_sha256`.
+
+        Runs name their executor by its folder (or a shipped one's name), whose contents can change
+        after the run: pretrained again with `--replace`, or shipped anew with another version of the
+        package. The checksum the run's first process recorded tells. Runs from before it was
+        recorded, and agents without an executor, pass.
+        """
+        recorded = next((process["executor_sha256"] for process in self.read_processes() if "executor_sha256" in process), None)
+        if recorded is not None and executor_sha256 != recorded:
+            raise CheckpointError(
+                f"{self.path} was trained with another executor than its config's ({self.read_config().agent.executor}) holds now "
+                f"(checksum {recorded[:12]}..., now {str(executor_sha256)[:12]}...); put that executor back to evaluate or resume it."
+            )
 
     def record_process_seconds(self, phases: PhaseSeconds) -> None:
         """Adds to this process's line of processes.jsonl (the last) its `seconds` by phase, with `compile` apart, and its `cache_hits`."""

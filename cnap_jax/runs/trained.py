@@ -19,6 +19,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from cnap_jax.agents.factory import executor_checksum
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.failures import first_line
@@ -84,9 +85,11 @@ class TrainedRun:
 def _load_final_params(folder: RunFolder) -> TrainedRun:
     """The run from its `params/` and `config.json`, which a finished run keeps when `checkpoints/` is gone."""
     config = folder.read_config()
+    trainer = trainer_for(config)
+    folder.check_executor(executor_checksum(trainer.agent))
     abstract = abstract_train_state(config)
     params, obs_stats = folder.read_params(abstract.params, abstract.obs_stats)
-    return TrainedRun(folder.path, trainer_for(config), params, obs_stats, config.ppo.num_updates)
+    return TrainedRun(folder.path, trainer, params, obs_stats, config.ppo.num_updates)
 
 
 def load_run(run_dir: Path | str) -> TrainedRun:
@@ -96,7 +99,8 @@ def load_run(run_dir: Path | str) -> TrainedRun:
     removes while it is read is passed over silently (see `restore_latest`).
 
     Raises:
-      CheckpointError: the folder has no usable checkpoint, and no `params/` of a finished run.
+      CheckpointError: the folder has no usable checkpoint, and no `params/` of a finished run; or
+        the run trained with another executor than its executor folder holds now.
       ExecutorLoadError: the run's executor folder is missing or corrupt.
     """
     run_dir = Path(run_dir)
@@ -113,8 +117,10 @@ def load_run(run_dir: Path | str) -> TrainedRun:
         return _load_final_params(folder)
     for step, reason in checkpoint.rejected:
         warnings.warn(f"{run_dir}: checkpoint {step} is unusable ({reason}); using {checkpoint.step}.", stacklevel=2)
+    trainer = trainer_for(checkpoint.config)
+    folder.check_executor(executor_checksum(trainer.agent))
     state = checkpoint.state
-    return TrainedRun(run_dir, trainer_for(checkpoint.config), state.params, state.obs_stats, checkpoint.step)
+    return TrainedRun(run_dir, trainer, state.params, state.obs_stats, checkpoint.step)
 
 
 def record_seed_episode(run: TrainedRun, greedy: bool, seed_index: int = 0) -> tuple[Any, float]:

@@ -7,6 +7,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from cnap_jax.agents.factory import executor_checksum
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.failures import close_all
@@ -60,7 +61,7 @@ def train_run(
     folder.create()
     if resume is None:
         folder.write_config(config)
-    folder.record_process(resumed_at_update)
+    folder.record_process(resumed_at_update, executor_checksum(trainer.agent))
     keys = train_keys(config)
     layout = make_layout(trainer, keys, make_mesh(devices), parallel)
     checkpointer = RunCheckpointer(folder.path, config, settings)
