@@ -11,8 +11,9 @@ of this process only), `resumed_at_update` (the update this process started from
 a new run), so a resumed run's `train_seconds` is not mistaken for the whole run's, and
 `jax`, `device` and `code` (the package's git commit, `+changes` if edited; `unknown` outside
 a checkout; see `cnap_jax.runs.provenance`). `processes.jsonl` has a line per training process
-of the run (`resumed_at_update`, `jax`, `device`, `code`, `started`): a run resumed on other
-machines or code says so. When the process
+of the run (`resumed_at_update`, `jax`, `device`, `code`, `started`, and for CNAP
+`executor_sha256`, the frozen executor's checksum, which `--resume` and `cnap_jax.evaluate`
+check): a run resumed on other machines or code says so. When the process
 ends, stopped or not, its line gets `seconds` (`compile`: tracing, lowering and compiling or
 reading programs from the cache; `initialize`, `train`, `evaluate`: each phase less its
 compilation) and `cache_hits`.
