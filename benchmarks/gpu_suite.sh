@@ -49,7 +49,7 @@ if [ "$part" = all ] || [ "$part" = part3 ]; then
   bench cnap_d3 300 --agent cnap --executor "$EXECUTOR" --gnn-steps 3 --unroll-length 16 --updates 1 --skip-brax --skip-physics
 fi
 if [ "$part" = all ] || [ "$part" = part2 ]; then
-  step pretrain_erdos_renyi 70 python3 -m cnap_jax.pretrain --graph erdos_renyi --out /tmp/gpu_suite_executor
+  step pretrain_erdos_renyi 70 python3 -m cnap_jax.pretrain --graph erdos_renyi --out /tmp/gpu_suite_executor --replace
   step train_humanoid_fast 240 python3 -m cnap_jax.train --env humanoid --preset fast --total-steps 655360 --eval-episodes 16 --out /tmp/gpu_suite_runs
   for f in eval.json metrics.csv learning_curve.png; do cp /tmp/gpu_suite_runs/*/"$f" "$OUT/humanoid_fast_$f" 2>/dev/null; done
   bench brax 280 --skip-physics

@@ -37,7 +37,6 @@ from typing import Annotated
 import jax
 import tyro
 
-from cnap_jax.agents.factory import executor_checksum
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset
 from cnap_jax.executors import SHIPPED_EXECUTORS
@@ -46,7 +45,7 @@ from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.progress import COMPILATION_CACHE_FOLDER, use_compilation_cache
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_lock import RunLocked
-from cnap_jax.runs.trained import abstract_train_state, trainer_for
+from cnap_jax.runs.trained import abstract_train_state, check_executor_unchanged, trainer_for
 from cnap_jax.runs.training_run import train_run
 from cnap_jax.training.checkpoints import Checkpoint, CheckpointError, CheckpointSettings, restore_latest, set_aside
 from cnap_jax.training.chunked import NonFiniteError, chunk_size
@@ -235,8 +234,8 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
     trainer = trainer_for(config)
     run_dir = run_dir or new_run_dir(args)
     folder = RunFolder(run_dir)
-    if folder.config_path.exists() and not folder.has_checkpoint():
-        # Killed before it saved update 0 (SIGKILL skips the clean-up of _train_locked): there is nothing to keep.
+    if jax.process_index() == 0 and folder.stopped_before_first_checkpoint():
+        # Killed before it saved update 0 (SIGKILL skips the clean-up of _train_locked); process 0 holds the lock.
         print(f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew.")
         folder.clear()
     if folder.checkpoints_path.exists():
@@ -253,12 +252,12 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
 def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, Checkpoint]:
     requested = config_from_args(args) if args.env is not None else None
     run_dir = args.resume.absolute()
+    check_executor_unchanged(RunFolder(run_dir))
     checkpoint = restore_latest(run_dir, abstract_train_state, requested)
     config = checkpoint.config
     if args.eval_episodes is not None:
         config = dataclasses.replace(config, eval_episodes=args.eval_episodes)
     trainer = trainer_for(config)
-    RunFolder(run_dir).check_executor(executor_checksum(trainer.agent))  # Before anything in the folder moves.
     if checkpoint.rejected:
         moved = set_aside(run_dir, [step for step, _ in checkpoint.rejected])
         for (step, reason), path in zip(checkpoint.rejected, moved):

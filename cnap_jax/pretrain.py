@@ -16,6 +16,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import Annotated
 
 import flax
 import jax
@@ -75,15 +76,26 @@ def holds_executor(directory: Path) -> bool:
     return True
 
 
+@dataclasses.dataclass(frozen=True)
+class PretrainArgs:
+    """Pretrain a value-iteration executor, measure it on held-out MDPs and save it."""
+
+    config: Annotated[PretrainConfig, tyro.conf.arg(name="")]
+    """The pretraining's settings, whose flags stand at the top level."""
+    replace: bool = False
+    """Replace a readable executor already in the output folder (the runs trained with it would then be refused by --resume and evaluate); without it, such a folder is refused before training."""
+
+
 def command(argv: list[str] | None = None) -> int:
     """The `cnap-pretrain` command: `main` with the settings of the command line; returns the exit code."""
-    config = tyro.cli(PretrainConfig, args=argv, prog="python -m cnap_jax.pretrain")
+    args = tyro.cli(PretrainArgs, args=argv, prog="python -m cnap_jax.pretrain")
+    config = args.config
     with quiet_library_noise():
         try:
             check_writable_folder(config.out_dir)
-            if not config.replace and holds_executor(config.out_dir):
+            if not args.replace and holds_executor(config.out_dir):
                 raise ConfigError(f"{config.out_dir} already holds an executor, which the runs trained with it read; "
-                                  "pass --replace to replace it, or choose another --out.")
+                                  "choose another --out, or pass --replace (those runs will then refuse to resume or evaluate).")
             main(config)
         except ConfigError as error:
             print(f"error: {error}", file=sys.stderr)

@@ -344,8 +344,9 @@ def selected_curves(args: Args) -> dict[tuple[str, str], Curve]:
 def report(args: Args) -> None:
     """Writes the table, the per-seed curves CSV and the figures from the run folders that exist.
 
-    Nothing is written until all is computed, and nothing at all without a run to report, so
-    that a wrong --runs-dir or a failure midway leaves the earlier results whole.
+    The table and the CSV are written only once both are computed, and nothing at all without a
+    run to report, so that a wrong --runs-dir or a failure while reading the runs leaves the
+    earlier results whole; the figures are drawn after them.
     """
     from cnap_jax.failures import write_atomically
 

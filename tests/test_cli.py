@@ -121,3 +121,13 @@ def test_a_failure_after_the_evaluation_leaves_a_run_that_resume_finishes(tmp_pa
 def test_plot_refuses_a_folder_as_its_image_before_reading_runs(tmp_path, capsys):
     assert plot.main([str(tmp_path), "--out", str(tmp_path)]) == 2
     assert capsys.readouterr().err == f"error: --out {tmp_path} is a folder; name the file to write, e.g. --out {tmp_path / 'learning_curves.png'}.\n"
+
+
+def test_a_finished_run_without_checkpoints_is_not_cleared_by_a_new_run_of_its_name(tmp_path, reference_run, capsys):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run.run_dir, run_dir)
+    shutil.rmtree(run_dir / "checkpoints")
+    before = folder_snapshot(run_dir)
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 2
+    assert capsys.readouterr().err == f"error: {run_dir} exists and is not empty; choose another --name or --out.\n"
+    assert folder_snapshot(run_dir) == before

@@ -1,15 +1,18 @@
 """`cnap_jax.runs.folder.RunFolder`: what it writes reads back, and the lock file alone is not a run."""
 
+import dataclasses
 import json
 
 import jax
 import numpy as np
 import pytest
 
+from cnap_jax.agents.factory import executor_checksum
 from cnap_jax.config import preset
 from cnap_jax.progress import PhaseSeconds
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_lock import LOCK_FILE
+from cnap_jax.runs.trained import check_executor_unchanged, trainer_for
 from cnap_jax.training.checkpoints import CheckpointError
 
 
@@ -71,12 +74,16 @@ def test_final_params_read_back_as_exported(tmp_path):
 
 def test_a_run_refuses_an_executor_other_than_the_one_it_trained_with(tmp_path):
     folder = RunFolder(tmp_path)
-    folder.write_config(preset("mountaincar"))
-    folder.check_executor("anything")  # A run from before the checksum was recorded passes.
-    folder.record_process(0, "a" * 64)
-    folder.record_process(4)
-    assert folder.read_processes()[0]["executor_sha256"] == "a" * 64 and "executor_sha256" not in folder.read_processes()[1]
-    folder.check_executor("a" * 64)
+    config = preset("mountaincar")
+    folder.write_config(dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="cnap")))
+    folder.record_process(0)
+    check_executor_unchanged(folder)  # A run from before the checksum was recorded passes.
+    folder.record_process(4, "a" * 64)
+    folder.record_process(8, "b" * 64)
+    assert folder.trained_executor_sha256() == "a" * 64, "the first recorded checksum is the run's"
     with pytest.raises(CheckpointError, match=r"was trained with another executor than its config's \(erdos_renyi\) holds now "
-                                              r"\(checksum aaaaaaaaaaaa\.\.\., now bbbbbbbbbbbb\.\.\.\); put that executor back"):
-        folder.check_executor("b" * 64)
+                                              r"\(checksum aaaaaaaaaaaa\.\.\., now [0-9a-f]{12}\.\.\.\); put that executor back"):
+        check_executor_unchanged(folder)
+    folder.processes_path.unlink()
+    folder.record_process(0, executor_checksum(trainer_for(folder.read_config()).agent))
+    check_executor_unchanged(folder)

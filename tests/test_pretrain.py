@@ -2,6 +2,7 @@
 
 import contextlib
 import io
+import shutil
 
 import jax
 import numpy as np
@@ -103,9 +104,15 @@ def test_an_output_folder_that_cannot_be_written_is_refused_before_training(tmp_
     assert not list(tmp_path.glob("**/manifest.json"))
 
 
-def test_an_executor_in_the_output_folder_is_kept_unless_replace_is_given(pretrained, capsys):
+def test_an_executor_in_the_output_folder_is_kept_unless_replace_is_given(pretrained, tmp_path, capsys):
     root, manifest, _ = pretrained
-    assert command(["--out", str(root / "erdos_renyi")]) == 2
-    assert capsys.readouterr().err == (f"error: {root / 'erdos_renyi'} already holds an executor, which the runs trained with it read; "
-                                       "pass --replace to replace it, or choose another --out.\n")
-    assert load_executor("erdos_renyi", root)[1] == manifest
+    out = tmp_path / "erdos_renyi"
+    shutil.copytree(root / "erdos_renyi", out)
+    assert command(["--out", str(out)]) == 2
+    assert capsys.readouterr().err == (f"error: {out} already holds an executor, which the runs trained with it read; "
+                                       "choose another --out, or pass --replace (those runs will then refuse to resume or evaluate).\n")
+    assert load_executor("erdos_renyi", tmp_path)[1] == manifest
+    tiny = [f"--{name.replace('_', '-')}={value}" for name, value in TINY.items()]
+    assert command([*tiny, "--seed", "1", "--out", str(out), "--replace"]) == 0
+    replaced = load_executor("erdos_renyi", tmp_path)[1]
+    assert replaced["params_sha256"] != manifest["params_sha256"] and replaced["config"]["seed"] == 1 and "replace" not in replaced["config"]

@@ -60,8 +60,6 @@ class PretrainConfig:
     """Type of the random training MDPs; cartpole_tree is one fixed MDP, the authors' CNAP-B graph."""
     out: Path | None = None
     """Directory for the checkpoint and manifest; None: ./executors/<graph> (the package's own, cnap_jax/executors/<graph>, only when named)."""
-    replace: bool = False
-    """Replace a readable executor already in the output folder (the runs trained with it would read the new one); without it, such a folder is refused before training."""
     seed: int = 0
     """Seed of the parameters, the training MDPs and the held-out MDPs."""
     num_states: int = 20

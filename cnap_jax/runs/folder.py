@@ -27,7 +27,7 @@ from cnap_jax.progress import PhaseSeconds
 from cnap_jax.runs.episodes import summarize
 from cnap_jax.runs.provenance import machine
 from cnap_jax.runs.run_lock import LOCK_FILE, hold_run_folder
-from cnap_jax.training.checkpoints import CHECKPOINT_DIR, CheckpointError, config_from_json, config_to_json, has_checkpoint
+from cnap_jax.training.checkpoints import CHECKPOINT_DIR, config_from_json, config_to_json, has_checkpoint
 from cnap_jax.training.metrics_log import METRICS_FILE, read_metrics
 
 
@@ -81,6 +81,13 @@ class RunFolder:
         """Deletes the folder and all in it, if it exists: a new run that failed before it trained, so that its name is free again."""
         shutil.rmtree(self.path, ignore_errors=True)
 
+    def stopped_before_first_checkpoint(self) -> bool:
+        """Whether the folder holds a run that stopped before anything worth keeping: its config.json, but no complete
+        checkpoint, metrics, evaluation or final parameters."""
+        return self.config_path.exists() and not self.has_checkpoint() and not any(
+            path.exists() for path in (self.metrics_path, self.eval_path, self.params_path)
+        )
+
     def clear(self) -> None:
         """Deletes all it holds but the lock file, which the process that clears it holds."""
         for path in self.path.iterdir():
@@ -128,20 +135,9 @@ class RunFolder:
                 **({"executor_sha256": executor_sha256} if executor_sha256 is not None else {}),
             }) + "\n")
 
-    def check_executor(self, executor_sha256: str | None) -> None:
-        """Raises CheckpointError if the run trained with another executor than the one of checksum `executor_sha256`.
-
-        Runs name their executor by its folder (or a shipped one's name), whose contents can change
-        after the run: pretrained again with `--replace`, or shipped anew with another version of the
-        package. The checksum the run's first process recorded tells. Runs from before it was
-        recorded, and agents without an executor, pass.
-        """
-        recorded = next((process["executor_sha256"] for process in self.read_processes() if "executor_sha256" in process), None)
-        if recorded is not None and executor_sha256 != recorded:
-            raise CheckpointError(
-                f"{self.path} was trained with another executor than its config's ({self.read_config().agent.executor}) holds now "
-                f"(checksum {recorded[:12]}..., now {str(executor_sha256)[:12]}...); put that executor back to evaluate or resume it."
-            )
+    def trained_executor_sha256(self) -> str | None:
+        """The checksum of the executor the run trained with, as its first process recorded it; None for other agents and older runs."""
+        return next((process["executor_sha256"] for process in self.read_processes() if "executor_sha256" in process), None)
 
     def record_process_seconds(self, phases: PhaseSeconds) -> None:
         """Adds to this process's line of processes.jsonl (the last) its `seconds` by phase, with `compile` apart, and its `cache_hits`."""

@@ -85,11 +85,34 @@ class TrainedRun:
 def _load_final_params(folder: RunFolder) -> TrainedRun:
     """The run from its `params/` and `config.json`, which a finished run keeps when `checkpoints/` is gone."""
     config = folder.read_config()
-    trainer = trainer_for(config)
-    folder.check_executor(executor_checksum(trainer.agent))
     abstract = abstract_train_state(config)
     params, obs_stats = folder.read_params(abstract.params, abstract.obs_stats)
-    return TrainedRun(folder.path, trainer, params, obs_stats, config.ppo.num_updates)
+    return TrainedRun(folder.path, trainer_for(config), params, obs_stats, config.ppo.num_updates)
+
+
+def check_executor_unchanged(folder: RunFolder) -> None:
+    """Raises CheckpointError if a CNAP run's executor folder no longer holds the executor it trained with.
+
+    Runs name their executor by its folder (or a shipped one's name), whose contents can change
+    after the run: pretrained again with `--replace`, or shipped anew with another version of the
+    package. The checksum the run's first process recorded tells; checked before the run's
+    checkpoints are read, whose shapes follow the executor's width. Runs from before it was
+    recorded, and agents without an executor, pass.
+
+    Raises:
+      CheckpointError: the checksums differ.
+      ExecutorLoadError: the executor folder is missing or corrupt.
+    """
+    recorded = folder.trained_executor_sha256()
+    if recorded is None:
+        return
+    config = folder.read_config()
+    now = executor_checksum(trainer_for(config).agent)
+    if now != recorded:
+        raise CheckpointError(
+            f"{folder.path} was trained with another executor than its config's ({config.agent.executor}) holds now "
+            f"(checksum {recorded[:12]}..., now {str(now)[:12]}...); put that executor back to evaluate or resume it."
+        )
 
 
 def load_run(run_dir: Path | str) -> TrainedRun:
@@ -105,6 +128,7 @@ def load_run(run_dir: Path | str) -> TrainedRun:
     """
     run_dir = Path(run_dir)
     folder = RunFolder(run_dir)
+    check_executor_unchanged(folder)
     if not folder.checkpoints_path.is_dir() and folder.params_path.is_dir():
         return _load_final_params(folder)
     try:
@@ -117,10 +141,8 @@ def load_run(run_dir: Path | str) -> TrainedRun:
         return _load_final_params(folder)
     for step, reason in checkpoint.rejected:
         warnings.warn(f"{run_dir}: checkpoint {step} is unusable ({reason}); using {checkpoint.step}.", stacklevel=2)
-    trainer = trainer_for(checkpoint.config)
-    folder.check_executor(executor_checksum(trainer.agent))
     state = checkpoint.state
-    return TrainedRun(run_dir, trainer, state.params, state.obs_stats, checkpoint.step)
+    return TrainedRun(run_dir, trainer_for(checkpoint.config), state.params, state.obs_stats, checkpoint.step)
 
 
 def record_seed_episode(run: TrainedRun, greedy: bool, seed_index: int = 0) -> tuple[Any, float]:

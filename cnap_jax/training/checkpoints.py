@@ -274,7 +274,7 @@ def restore_latest(
     directory = (Path(run_dir) / CHECKPOINT_DIR).absolute()
     if not directory.is_dir():
         raise CheckpointError(f"{run_dir} holds no {CHECKPOINT_DIR}/ folder: it is not a run folder of cnap_jax.train, or its "
-                              "run stopped before its first checkpoint (then start it again with the command that made it).")
+                              "run is still starting or stopped before its first checkpoint (then start it again with the command that made it).")
     for attempt in range(_LISTING_ATTEMPTS):
         try:
             return _restore_newest_usable(directory, abstract_state, requested)
@@ -301,8 +301,8 @@ def _restore_newest_usable(
                 continue
             return dataclasses.replace(checkpoint, rejected=tuple(rejected))
     if not rejected:
-        raise CheckpointError(f"{directory} is empty: the run stopped before its first checkpoint, so there is nothing to resume; "
-                              "start it again with the command that made it (under the same --name its folder is cleared).")
+        raise CheckpointError(f"{directory} holds no checkpoint yet: its run is still starting, or stopped before its first "
+                              "checkpoint (then start it again with the command that made it).")
     reasons = "".join(f"\n  step {step}: {reason}" for step, reason in rejected)
     raise CheckpointError(f"no usable checkpoint in {directory}{reasons}")
 
