@@ -430,14 +430,19 @@ def improvement(args: Args) -> None:
     sources = ", ".join(f"`{path}`" for path in args.curves)
     lines = ["# MuJoCo (Figures 4 and 5): CNAP against PPO", "", f"From {sources}.", ""]
     lines += improvement_lines(read_curves(args.curves, selected_agents(args)))
+    from cnap_jax.failures import write_atomically
+
     path = args.results_dir / "mujoco_improvement.md"
-    path.write_text("\n".join(lines) + "\n")
+    write_atomically(path, "\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"wrote {path}")
 
 
 def read_curves(paths: tuple[Path, ...], selected: list[tuple[str, str]]) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:
     """The selected (env, agent) curves of `mujoco_curves.csv` files: env steps `[U]` and returns `[S, U]` (NaN: no episode ended)."""
+    missing = [str(path) for path in paths if not path.is_file()]
+    if missing:
+        raise SystemExit(f"error: --curves {' '.join(missing)}: no such file; name the mujoco_curves.csv of earlier reports.")
     rows: dict[tuple[str, str], dict[int, dict[int, tuple[int, float]]]] = {}
     for path in paths:
         with path.open(newline="") as file:

@@ -128,3 +128,10 @@ def test_a_failed_training_process_is_named_with_its_last_log_line(tmp_path, loa
     assert f"  fails failed: error: the disk is full. ({tmp_path / 'fails.log'})" in capsys.readouterr().out
     with pytest.raises(SystemExit, match="fails failed"):
         script.exit_if_failed(["fails"])
+
+
+def test_figure_names_a_missing_curves_file_in_one_sentence(tmp_path, load_experiment):
+    script = load_experiment("mujoco_figures")
+    args = script.Args(command="figure", curves=(tmp_path / "gone.csv",), results_dir=tmp_path / "results")
+    with pytest.raises(SystemExit, match=f"--curves {tmp_path / 'gone.csv'}: no such file"):
+        script.figures_from_curves(args)
