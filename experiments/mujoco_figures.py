@@ -171,8 +171,9 @@ def train(args: Args) -> None:
     exit_if_failed(run_commands(pending, args.runs_dir, args.jobs, args.time_limit))
 
 
-STOPPED_EXITS = (0, 124, 143)
-"""Exit codes of a training process that did not fail: finished, stopped by its --time-limit, stopped by SIGTERM (resumable)."""
+STOPPED_EXITS = (0, 124, 143, -signal.SIGTERM)
+"""Exit codes of a training process that did not fail: finished, stopped by its --time-limit, stopped by SIGTERM (resumable;
+-SIGTERM where the signal ended it before its handler was installed)."""
 
 
 def exit_if_failed(failed: list[str]) -> None:
@@ -234,7 +235,7 @@ def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int
             running.remove(entry)
             seconds = time.monotonic() - started
             print(f"{name}: exit {process.returncode} after {seconds:.0f} s", flush=True)
-            if process.returncode not in STOPPED_EXITS and process.returncode != -signal.SIGTERM:
+            if process.returncode not in STOPPED_EXITS:
                 failed.append(name)
                 log_lines = (runs_dir / f"{name}.log").read_text(errors="replace").strip().splitlines() or ["(empty)"]
                 print(f"  {name} failed: {log_lines[-1]} ({runs_dir / f'{name}.log'})", flush=True)
@@ -424,14 +425,14 @@ def improvement_lines(curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray
 
 def improvement(args: Args) -> None:
     """Writes `mujoco_improvement.md`, `improvement_lines` of the curves CSVs of earlier reports (`--curves`)."""
+    from cnap_jax.failures import write_atomically
+
     if not args.curves:
         raise SystemExit("error: improvement needs --curves, the mujoco_curves.csv files to compare.")
     args.results_dir.mkdir(parents=True, exist_ok=True)
     sources = ", ".join(f"`{path}`" for path in args.curves)
     lines = ["# MuJoCo (Figures 4 and 5): CNAP against PPO", "", f"From {sources}.", ""]
     lines += improvement_lines(read_curves(args.curves, selected_agents(args)))
-    from cnap_jax.failures import write_atomically
-
     path = args.results_dir / "mujoco_improvement.md"
     write_atomically(path, "\n".join(lines) + "\n")
     print("\n".join(lines))

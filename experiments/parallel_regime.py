@@ -265,9 +265,7 @@ def train_brax(args: Args) -> None:
         "jax": jax.__version__, "brax": brax.__version__, "command": " ".join([sys.executable, *sys.argv]),
         "code": code_version(),
     }
-    temporary = path.with_suffix(".tmp")
-    temporary.write_text(json.dumps(result, indent=1))
-    temporary.replace(path)
+    write_atomically(path, json.dumps(result, indent=1))
 
 
 def read_scalars(events_dir: Path, tag: str) -> list[tuple[float, list[tuple[int, float, float]]]]:
