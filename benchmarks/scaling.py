@@ -3,7 +3,9 @@
 Each device count n trains `envs_per_device * n` environments with the environments sharded
 over the first n devices (`cnap_jax.training.parallel`, `data` mode), so that the per-device work
 stays fixed; one JSON line per n gives env-steps/s, the speed-up over one device and the
-peak memory of each device used. Compilation is excluded.
+peak memory of each device used. Compilation is excluded. A multi-host run (the same command
+on every host, see `initialize_distributed`) measures all the devices at once; process 0 prints
+the line, with its own devices' peak memory.
 
   python benchmarks/scaling.py --env humanoid --envs-per-device 2048 --agent cnap
 """
@@ -19,7 +21,7 @@ import tyro
 
 from cnap_jax.config import AgentConfig, PPOConfig, TrainConfig
 from cnap_jax.training.loop import make_train
-from cnap_jax.training.parallel import initialize_distributed, make_mesh, parallel_functions
+from cnap_jax.training.parallel import initialize_distributed, is_writer, make_mesh, parallel_functions
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +47,9 @@ class Args:
 
 
 def device_counts(available: int) -> list[int]:
+    """1, 2, 4, ... devices up to `available`; of a multi-host run only `available`, since every process needs devices in the mesh."""
+    if jax.process_count() > 1:
+        return [available]
     counts, n = [], 1
     while n <= available:
         counts.append(n)
@@ -72,19 +77,22 @@ def measure(args: Args, num_devices: int) -> dict:
     start = time.perf_counter()
     jax.block_until_ready(run(states))
     elapsed = time.perf_counter() - start
-    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use") for d in jax.devices()[:num_devices]]
+    mine = [device for device in jax.devices()[:num_devices] if device.process_index == jax.process_index()]
+    peaks = [(device.memory_stats() or {}).get("peak_bytes_in_use") for device in mine]
     return {"devices": num_devices, "num_envs": num_envs, "sps": args.updates * config.ppo.batch_size / elapsed, "peak_bytes": peaks}
 
 
 def main(args: Args) -> None:
     available = jax.device_count() if args.max_devices == 0 else min(args.max_devices, jax.device_count())
+    counts = device_counts(available)
     first = None
-    for n in device_counts(available):
+    for n in counts:
         result = measure(args, n) | {"env": args.env, "agent": args.agent, "device": jax.devices()[0].device_kind}
         first = first or result["sps"]
-        result["speedup"] = result["sps"] / first
-        result["efficiency"] = result["speedup"] / n
-        print(json.dumps(result), flush=True)
+        result["speedup"] = result["sps"] / first  # Over the fewest devices measured: one, but on several hosts all.
+        result["efficiency"] = result["speedup"] * counts[0] / n
+        if is_writer():
+            print(json.dumps(result), flush=True)
 
 
 if __name__ == "__main__":

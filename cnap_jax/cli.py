@@ -51,7 +51,7 @@ from cnap_jax.training.checkpoints import Checkpoint, CheckpointError, Checkpoin
 from cnap_jax.training.chunked import NonFiniteError, chunk_size
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.memory_estimate import check_fits
-from cnap_jax.training.parallel import check_divisible, initialize_distributed, make_mesh
+from cnap_jax.training.parallel import check_divisible, initialize_distributed, is_writer, make_mesh, sync_processes
 from cnap_jax.training.stopping import RESUME_COMMAND, TrainingStopped
 from cnap_jax.validation import validate
 
@@ -225,7 +225,8 @@ def new_run_dir(args: TrainArgs) -> Path:
 def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Trainer, Path, CheckpointSettings]:
     """The trainer, run folder (default: `new_run_dir(args)`) and checkpoint settings of a new run.
 
-    A folder left by a run killed before its first checkpoint is cleared and used.
+    A folder left by a run killed before its first checkpoint is cleared and used. The processes
+    of a multi-host run check the folder between two barriers, where none of them writes it.
 
     Raises:
       CheckpointError: the run folder holds something already (its lock file aside).
@@ -234,14 +235,16 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
     trainer = trainer_for(config)
     run_dir = run_dir or new_run_dir(args)
     folder = RunFolder(run_dir)
-    if jax.process_index() == 0 and folder.stopped_before_first_checkpoint():
-        # Killed before it saved update 0 (SIGKILL skips the clean-up of _train_locked); process 0 holds the lock.
+    if is_writer() and folder.stopped_before_first_checkpoint():
+        # Killed before it saved update 0 (SIGKILL skips the clean-up of _train_locked); the writer holds the lock.
         print(f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew.")
         folder.clear()
+    sync_processes("cnap_jax: new run folder cleared")
     if folder.checkpoints_path.exists():
         raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
     if folder.holds_files():
         raise CheckpointError(f"{run_dir} exists and is not empty; choose another --name or --out.")
+    sync_processes("cnap_jax: new run folder checked")
     settings = CheckpointSettings(
         every=args.checkpoint_every or chunk_size(config.ppo.num_updates),
         keep=args.keep_checkpoints or DEFAULT_KEEP_CHECKPOINTS,
@@ -258,7 +261,8 @@ def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, 
     if args.eval_episodes is not None:
         config = dataclasses.replace(config, eval_episodes=args.eval_episodes)
     trainer = trainer_for(config)
-    if checkpoint.rejected:
+    sync_processes("cnap_jax: checkpoints read")
+    if checkpoint.rejected and is_writer():
         moved = set_aside(run_dir, [step for step, _ in checkpoint.rejected])
         for (step, reason), path in zip(checkpoint.rejected, moved):
             print(f"warning: checkpoint {step} is unusable ({reason}); moved to {path}.", file=sys.stderr)
@@ -325,7 +329,7 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
         return stopped.exit_code
     except BaseException:
         folder = RunFolder(run_dir)
-        if resume is None and not folder.has_checkpoint(after=0):
+        if is_writer() and resume is None and not folder.has_checkpoint(after=0):
             folder.remove()
         raise
     return 0
@@ -356,6 +360,8 @@ def check_arguments(args: TrainArgs) -> Path:
     """
     if args.wandb and importlib.util.find_spec("wandb") is None:
         raise ConfigError("--wandb needs the wandb package: pip install wandb, or drop --wandb.")
+    if jax.process_count() > 1 and args.devices not in (0, jax.device_count()):
+        raise ConfigError(f"a run of {jax.process_count()} processes trains on the devices of all of them: pass --devices 0.")
     for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
         if value is not None and value < 1:
             raise ConfigError(f"{flag} must be positive; got {value}.")
@@ -378,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             run_dir = check_arguments(args)
             # The processes of a multi-host run share the folder: the first holds it for all.
-            with RunFolder(run_dir).lock() if jax.process_index() == 0 else contextlib.nullcontext():
+            with RunFolder(run_dir).lock() if is_writer() else contextlib.nullcontext():
                 return _train_locked(args, run_dir)
         except (ConfigError, CheckpointError, RunLocked, ExecutorLoadError) as error:
             print(f"error: {error}", file=sys.stderr)

@@ -8,6 +8,7 @@ import jax
 import numpy as np
 
 from cnap_jax.agents.factory import executor_checksum
+from cnap_jax.agents.networks import Params
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.failures import close_all
@@ -19,8 +20,9 @@ from cnap_jax.runs.trained import eval_keys, train_keys
 from cnap_jax.training.checkpoints import Checkpoint, CheckpointSettings, RunCheckpointer
 from cnap_jax.training.chunked import ChunkCallbacks, ChunkProgress, NonFiniteError, train_in_chunks
 from cnap_jax.training.loop import Trainer
-from cnap_jax.training.metrics_log import RunLogger
-from cnap_jax.training.parallel import Layout, make_layout, make_mesh
+from cnap_jax.training.metrics_log import RunLogger, SilentLogger
+from cnap_jax.training.normalization import RunningMeanStd
+from cnap_jax.training.parallel import Layout, is_writer, make_layout, make_mesh, to_host
 from cnap_jax.training.records import TrainState
 from cnap_jax.training.stopping import StopRequests, stop_if_requested, stop_requests
 
@@ -58,15 +60,17 @@ def train_run(
     config = trainer.config
     folder = RunFolder(Path(run_dir).absolute())
     resumed_at_update = 0 if resume is None else resume.step
-    folder.create()
-    if resume is None:
-        folder.write_config(config)
-    folder.record_process(resumed_at_update, executor_checksum(trainer.agent))
+    writer = is_writer()
+    if writer:
+        folder.create()
+        if resume is None:
+            folder.write_config(config)
+        folder.record_process(resumed_at_update, executor_checksum(trainer.agent))
     keys = train_keys(config)
     layout = make_layout(trainer, keys, make_mesh(devices), parallel)
     checkpointer = RunCheckpointer(folder.path, config, settings)
     try:
-        logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project)
+        logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project) if writer else SilentLogger()
     except BaseException as error:
         close_all((checkpointer.close,), error)
         raise
@@ -78,20 +82,27 @@ def train_run(
             with phases.timed("train"):
                 states, train_seconds = _train(trainer, states, layout, checkpointer, logger, stop)
         with phases.timed("evaluate"):
-            returns = _evaluate(trainer, states)
+            params, obs_stats = to_host((states.params, states.obs_stats))
+            returns = _evaluate(trainer, params, obs_stats)
         logger.log_eval(returns, config.ppo.num_updates)
     except BaseException as error:
-        close_all((checkpointer.close, logger.close, lambda: folder.record_process_seconds(phases)), error)
+        close_all((checkpointer.close, logger.close, lambda: _record_seconds(folder, phases)), error)
         raise
     close_all((checkpointer.close, logger.close))
-    folder.record_process_seconds(phases)
-
+    _record_seconds(folder, phases)
+    folder.export_params(params, obs_stats)  # By every process: orbax's save is a collective, process 0 writes.
     # eval.json last: it marks the run finished, so a failure before it leaves a run that --resume completes.
-    folder.export_params(states.params, states.obs_stats)
-    _plot_learning_curve(folder, config)
-    folder.write_eval(returns, config.seeds_by_sampler(), train_seconds, resumed_at_update)
-    print(f"trained in {train_seconds:.1f} s; run folder: {folder.path}")
+    if writer:
+        _plot_learning_curve(folder, config)
+        folder.write_eval(returns, config.seeds_by_sampler(), train_seconds, resumed_at_update)
+        print(f"trained in {train_seconds:.1f} s; run folder: {folder.path}")
     return states, returns
+
+
+def _record_seconds(folder: RunFolder, phases: PhaseSeconds) -> None:
+    """Adds this process's phase seconds to processes.jsonl, if this process writes the run folder."""
+    if is_writer():
+        folder.record_process_seconds(phases)
 
 
 def _initial_states(
@@ -137,12 +148,15 @@ def _train(
             raise NonFiniteError(f"{error}; training stopped. The last good {kept} is left in place.") from error
 
 
-def _evaluate(trainer: Trainer, states: TrainState) -> dict[str, np.ndarray]:
-    """The final evaluation's returns `[S, E]` of each mode, printed as one summary line each."""
+def _evaluate(trainer: Trainer, params: Params, obs_stats: RunningMeanStd) -> dict[str, np.ndarray]:
+    """The final evaluation's returns `[S, E]` of each mode, printed as one summary line each.
+
+    Each process of a multi-host run evaluates the whole, on its own devices.
+    """
     config = trainer.config
     eval_env = make_env(config.env, config.eval_episodes, config.episode_length)
     returns = evaluate_seeds(
-        trainer.agent, states.params, states.obs_stats, eval_keys(config), env=eval_env, config=config, show_progress=True,
+        trainer.agent, params, obs_stats, eval_keys(config), env=eval_env, config=config, show_progress=True,
     )
     for mode, mode_returns in returns.items():
         print("\n".join(format_summaries(config, mode, mode_returns)))

@@ -34,6 +34,7 @@ import orbax.checkpoint as ocp
 from cnap_jax.config import TrainConfig
 from cnap_jax.failures import WriteFailed, first_line
 from cnap_jax.gnn_executor.processor import ExecutorLoadError, params_sha256
+from cnap_jax.training.parallel import to_host
 
 CHECKPOINT_DIR = "checkpoints"
 SET_ASIDE_DIR = "rejected_checkpoints"
@@ -181,7 +182,7 @@ class RunCheckpointer:
         Raises:
           WriteFailed: this write, or the one before it, failed (a full disk, for example).
         """
-        host_state = jax.device_get(state)
+        host_state = to_host(state)
         self._state_bytes = sum(np.asarray(leaf).nbytes for leaf in jax.tree.leaves(host_state))
         step = int(np.asarray(host_state.update).flat[0])  # Seeds train in lockstep.
         meta = {

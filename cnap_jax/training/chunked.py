@@ -16,7 +16,7 @@ import tqdm
 from cnap_jax.config import TrainConfig
 from cnap_jax.progress import compile_ahead, format_duration
 from cnap_jax.training.loop import Trainer
-from cnap_jax.training.parallel import Layout
+from cnap_jax.training.parallel import Layout, to_host
 from cnap_jax.training.records import TrainState
 from cnap_jax.training.seeds import vmap_seeds
 
@@ -140,7 +140,7 @@ def train_in_chunks(
     """
     callbacks = callbacks or ChunkCallbacks()
     num_updates = trainer.config.ppo.num_updates
-    start = int(np.asarray(states.update).flat[0])
+    start = int(to_host(states.update).flat[0])
     chunk = chunk_size(num_updates, checkpoint_every, start)
 
     callbacks.at_boundary(states, 0.0)  # Before a compilation that may take minutes.
@@ -151,7 +151,7 @@ def train_in_chunks(
         callbacks.at_boundary(states, chunk_seconds)
         chunk_start = time.perf_counter()
         states, metrics, params_finite = run_chunk(states)
-        metrics, params_finite = jax.device_get((metrics, params_finite))
+        metrics, params_finite = to_host((metrics, params_finite))
         chunk_seconds = time.perf_counter() - chunk_start
         elapsed += chunk_seconds
         callbacks.on_chunk(first + 1, metrics, chunk_seconds)

@@ -46,7 +46,7 @@ def minibatch_bytes(trainer: Trainer) -> int:
 
 def device_memory_bytes() -> int:
     """The memory of one device: what XLA may allocate on an accelerator, the machine's RAM on CPU."""
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     if "bytes_limit" in stats:
         return int(stats["bytes_limit"])
     return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")

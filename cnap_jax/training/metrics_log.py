@@ -163,3 +163,16 @@ def _start_wandb(run_dir: Path, config: TrainConfig, project: str):
         dir=str(run_dir),
         config=dataclasses.asdict(config),
     )
+
+
+class SilentLogger:
+    """`RunLogger`'s methods, logging nothing: the other processes of a multi-host run, whose process 0 logs."""
+
+    def log_updates(self, metrics: dict[str, np.ndarray], first_update: int) -> None:
+        del metrics, first_update
+
+    def log_eval(self, returns: dict[str, np.ndarray], update: int) -> None:
+        del returns, update
+
+    def close(self) -> None:
+        pass

@@ -12,7 +12,9 @@ one device, with `jax.sharding` annotations on its inputs and outputs, and XLA p
   communicated.
 
 A single device is the mesh of size 1. Several hosts: call `initialize_distributed()` first
-(every process runs the same command), then the mesh spans every host's devices.
+(every process runs the same command), then the mesh spans every host's devices. Every process
+computes; process 0 alone writes the run folder (`is_writer`), and arrays come to the host
+through `to_host`, which gathers what other processes hold.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from cnap_jax.config import ConfigError
@@ -55,6 +58,24 @@ def initialize_distributed() -> bool:
         jax.distributed.initialize()
         return True
     return False
+
+
+def is_writer() -> bool:
+    """Whether this process writes the run folder: process 0 of a multi-host run, the only one otherwise."""
+    return jax.process_index() == 0
+
+
+def to_host(tree: Any) -> Any:
+    """`tree`'s arrays as NumPy arrays whole, on every process; of a multi-host run, gathered from every host."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def sync_processes(name: str) -> None:
+    """Waits until every process of a multi-host run reaches the barrier `name`; at once with one process."""
+    if jax.process_count() > 1:
+        multihost_utils.sync_global_devices(name)
 
 
 def make_mesh(num_devices: int = 0) -> Mesh:

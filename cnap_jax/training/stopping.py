@@ -25,6 +25,7 @@ import jax
 import numpy as np
 
 from cnap_jax.training.checkpoints import RunCheckpointer
+from cnap_jax.training.parallel import to_host
 
 TIME_LIMIT_EXIT_CODE = 124
 
@@ -62,10 +63,25 @@ class StopRequests:
     def reason(self, next_chunk_seconds: float = 0.0) -> tuple[str, int] | None:
         """Why to stop before a chunk expected to take `next_chunk_seconds`, and the exit code; None: go on."""
         if self.signal_number is not None:
-            return signal.Signals(self.signal_number).name, 128 + self.signal_number
+            return _stop_reason(128 + self.signal_number)
         if self._deadline is not None and time.monotonic() + next_chunk_seconds > self._deadline:
-            return "the time limit", TIME_LIMIT_EXIT_CODE
+            return _stop_reason(TIME_LIMIT_EXIT_CODE)
         return None
+
+
+def _stop_reason(exit_code: int) -> tuple[str, int]:
+    """What stopped training, in words, with its exit code."""
+    return ("the time limit" if exit_code == TIME_LIMIT_EXIT_CODE else signal.Signals(exit_code - 128).name), exit_code
+
+
+def agreed_reason(requested: tuple[str, int] | None) -> tuple[str, int] | None:
+    """The stop that the first process asking for one asks for, the same on every process of a multi-host run.
+
+    The processes of a run compute together, so they stop together: one that stopped alone
+    would leave the others waiting for it.
+    """
+    exit_codes = to_host(np.array([0 if requested is None else requested[1]], np.int32))
+    return next((_stop_reason(int(code)) for code in exit_codes if code), None)
 
 
 @contextlib.contextmanager
@@ -101,10 +117,12 @@ def stop_if_requested(stop: StopRequests, next_chunk_seconds: float, states: Any
       checkpointer: the run's; the states are saved unless they already are.
     """
     requested = stop.reason(next_chunk_seconds)
+    if jax.process_count() > 1:
+        requested = agreed_reason(requested)
     if requested is None:
         return
     reason, exit_code = requested
-    step = int(np.asarray(jax.device_get(states.update)).flat[0])
+    step = int(to_host(states.update).flat[0])
     if checkpointer.latest_step() != step:
         checkpointer.save(states)
     raise TrainingStopped(
