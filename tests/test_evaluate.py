@@ -11,7 +11,6 @@ import pytest
 
 from cnap_jax import cli, evaluate
 from cnap_jax.gnn_executor.processor import default_executor_root
-from cnap_jax.runs.trained import trainer_for
 from tiny_runs import TINY_ARGS, problem_lines
 
 
@@ -117,7 +116,7 @@ def test_evaluate_uses_a_finished_runs_params_when_no_checkpoint_is_usable(tmp_p
     assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes x 2 seed(s)" in captured.out
 
 
-def test_a_cnap_run_whose_executor_folder_changed_is_refused_in_one_sentence(tmp_path, capsys):
+def test_a_cnap_run_whose_executor_folder_changed_is_refused_in_one_sentence_in_the_same_process(tmp_path, capsys):
     executor = tmp_path / "executor"
     shutil.copytree(default_executor_root() / "binary", executor)
     run_dir = tmp_path / "runs" / "cnap"
@@ -126,7 +125,6 @@ def test_a_cnap_run_whose_executor_folder_changed_is_refused_in_one_sentence(tmp
     assert len(json.loads((run_dir / "processes.jsonl").read_text().splitlines()[0])["executor_sha256"]) == 64
     shutil.rmtree(executor)
     shutil.copytree(default_executor_root() / "erdos_renyi", executor)  # Pretrained anew into the same folder, as --replace does.
-    trainer_for.cache_clear()  # As in a new process: the trainer loads the executor again.
     capsys.readouterr()
     assert evaluate.main([str(run_dir), "--episodes", "1"]) == 2
     assert f"error: {run_dir} was trained with another executor than its config's ({executor}) holds now" in capsys.readouterr().err

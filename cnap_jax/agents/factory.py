@@ -1,4 +1,4 @@
-"""`make_agent(config, action_dim)`: the agent that a training configuration names; `executor_checksum` of its frozen executor."""
+"""`make_agent(config, action_dim)`: the agent that a training configuration names; its executor's folder and checksum."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from cnap_jax.agents.networks import Agent, BaselineAgent
 from cnap_jax.agents.samplers import SAMPLERS, tree_width
 from cnap_jax.config import ConfigError, TrainConfig
 from cnap_jax.executors import SHIPPED_EXECUTORS
-from cnap_jax.gnn_executor.processor import load_executor, params_sha256
+from cnap_jax.gnn_executor.processor import default_executor_root, load_executor, params_sha256
 
 
 def make_agent(config: TrainConfig, action_dim: int) -> Agent:
@@ -38,11 +38,8 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
         )
     if agent.tree_precision not in ("default", "F32_F32_F32") and jax.default_backend() == "cpu":
         raise ConfigError(f"agent.tree_precision {agent.tree_precision} needs a GPU: the CPU computes matmuls in float32 only.")
-    if agent.executor in SHIPPED_EXECUTORS:
-        processor_params, manifest = load_executor(agent.executor)
-    else:
-        executor_dir = Path(agent.executor).absolute()
-        processor_params, manifest = load_executor(executor_dir.name, executor_dir.parent)
+    folder = executor_folder(agent.executor)
+    processor_params, manifest = load_executor(folder.name, folder.parent)
     tree = TreeSpec(
         action_dim=action_dim,
         num_bins=agent.num_bins,
@@ -69,6 +66,11 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
         transition_sigma=agent.transition_sigma,
         tree_precision=None if agent.tree_precision == "default" else agent.tree_precision,
     )
+
+
+def executor_folder(executor: str) -> Path:
+    """The folder that `agent.executor` names: a shipped executor's, or the path given."""
+    return default_executor_root() / executor if executor in SHIPPED_EXECUTORS else Path(executor).absolute()
 
 
 def executor_checksum(agent: Agent) -> str | None:

@@ -19,7 +19,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from cnap_jax.agents.factory import executor_checksum
+from cnap_jax.agents.factory import executor_checksum, executor_folder
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.failures import first_line
@@ -51,10 +51,28 @@ def eval_keys(config: TrainConfig) -> jax.Array:
     return _seed_keys(config, 1)
 
 
-@functools.lru_cache(maxsize=8)
 def trainer_for(config: TrainConfig) -> Trainer:
-    """`make_train(config)`, built once per configuration (a CNAP agent loads its executor)."""
+    """`make_train(config)`, built once per configuration and state of its executor's files (a CNAP agent loads its executor).
+
+    An executor pretrained again into the same folder is loaded again, so that a notebook or
+    script that trains, pretrains with `--replace` and checks a run in one process sees it.
+    """
+    return _cached_trainer(config, _executor_files(config))
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_trainer(config: TrainConfig, executor_files: tuple) -> Trainer:
+    del executor_files  # Part of the cache's key only.
     return make_train(config)
+
+
+def _executor_files(config: TrainConfig) -> tuple:
+    """Path, size and modification time of each file in a CNAP config's executor folder; () for PPO."""
+    if config.agent.kind != "cnap":
+        return ()
+    folder = executor_folder(config.agent.executor)
+    files = sorted(path for path in folder.rglob("*") if path.is_file())
+    return tuple((str(path), path.stat().st_size, path.stat().st_mtime_ns) for path in files)
 
 
 def abstract_train_state(config: TrainConfig) -> TrainState:
