@@ -84,6 +84,8 @@ def measure(args: Args, num_devices: int) -> dict:
 
 def main(args: Args) -> None:
     available = jax.device_count() if args.max_devices == 0 else min(args.max_devices, jax.device_count())
+    if jax.process_count() > 1 and available < jax.device_count():
+        raise SystemExit(f"error: a run of {jax.process_count()} processes measures all {jax.device_count()} devices: drop --max-devices.")
     counts = device_counts(available)
     first = None
     for n in counts:

@@ -51,7 +51,16 @@ from cnap_jax.training.checkpoints import Checkpoint, CheckpointError, Checkpoin
 from cnap_jax.training.chunked import NonFiniteError, chunk_size
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.memory_estimate import check_fits
-from cnap_jax.training.parallel import check_divisible, initialize_distributed, is_writer, make_mesh, sync_processes
+from cnap_jax.training.parallel import (
+    OtherProcessFailed,
+    check_divisible,
+    failing_together,
+    gather_text,
+    initialize_distributed,
+    is_writer,
+    make_mesh,
+    sync_processes,
+)
 from cnap_jax.training.stopping import RESUME_COMMAND, TrainingStopped
 from cnap_jax.validation import validate
 
@@ -235,16 +244,16 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
     trainer = trainer_for(config)
     run_dir = run_dir or new_run_dir(args)
     folder = RunFolder(run_dir)
-    if is_writer() and folder.stopped_before_first_checkpoint():
-        # Killed before it saved update 0 (SIGKILL skips the clean-up of _train_locked); the writer holds the lock.
-        print(f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew.")
-        folder.clear()
-    sync_processes("cnap_jax: new run folder cleared")
+    with failing_together("to clear the run folder"):
+        if is_writer() and folder.stopped_before_first_checkpoint():
+            # Killed before it saved update 0 (SIGKILL skips the clean-up of _train_locked); the writer holds the lock.
+            print(f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew.")
+            folder.clear()
     if folder.checkpoints_path.exists():
         raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
     if folder.holds_files():
         raise CheckpointError(f"{run_dir} exists and is not empty; choose another --name or --out.")
-    sync_processes("cnap_jax: new run folder checked")
+    sync_processes("cnap_jax: new run folder checked")  # Before process 0 writes it.
     settings = CheckpointSettings(
         every=args.checkpoint_every or chunk_size(config.ppo.num_updates),
         keep=args.keep_checkpoints or DEFAULT_KEEP_CHECKPOINTS,
@@ -261,11 +270,12 @@ def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, 
     if args.eval_episodes is not None:
         config = dataclasses.replace(config, eval_episodes=args.eval_episodes)
     trainer = trainer_for(config)
-    sync_processes("cnap_jax: checkpoints read")
-    if checkpoint.rejected and is_writer():
-        moved = set_aside(run_dir, [step for step, _ in checkpoint.rejected])
-        for (step, reason), path in zip(checkpoint.rejected, moved):
-            print(f"warning: checkpoint {step} is unusable ({reason}); moved to {path}.", file=sys.stderr)
+    sync_processes("cnap_jax: checkpoints read")  # Before process 0 moves the rejected ones.
+    with failing_together("to set the unusable checkpoints aside"):  # Its end: before any process lists the steps again.
+        if checkpoint.rejected and is_writer():
+            moved = set_aside(run_dir, [step for step, _ in checkpoint.rejected])
+            for (step, reason), path in zip(checkpoint.rejected, moved):
+                print(f"warning: checkpoint {step} is unusable ({reason}); moved to {path}.", file=sys.stderr)
     settings = CheckpointSettings(
         every=args.checkpoint_every or checkpoint.settings.every,
         keep=args.keep_checkpoints or checkpoint.settings.keep,
@@ -373,7 +383,21 @@ def check_arguments(args: TrainArgs) -> Path:
             raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
         return args.resume.absolute()
     check_writable_folder(args.out)
-    return new_run_dir(args)
+    return agreed_run_dir(args, new_run_dir(args))
+
+
+def agreed_run_dir(args: TrainArgs, run_dir: Path) -> Path:
+    """The new run folder of every process of a multi-host run: process 0's, whose clock names it unless --name does.
+
+    Raises:
+      ConfigError: the processes' --out or --name differ.
+    """
+    run_dirs = [Path(text) for text in gather_text(str(run_dir))]
+    differ = {path.parent if args.name is None else path for path in run_dirs}
+    if len(differ) > 1:
+        raise ConfigError(f"the processes of this run name different run folders ({', '.join(map(str, sorted(differ)))}); "
+                          "give every process the same --out and --name.")
+    return run_dirs[0]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -383,10 +407,12 @@ def main(argv: list[str] | None = None) -> int:
     with quiet_library_noise(args.debug):
         try:
             run_dir = check_arguments(args)
-            # The processes of a multi-host run share the folder: the first holds it for all.
-            with RunFolder(run_dir).lock() if is_writer() else contextlib.nullcontext():
+            with contextlib.ExitStack() as held:
+                with failing_together("to lock the run folder"):
+                    if is_writer():  # The processes of a multi-host run share the folder: the first holds it for all.
+                        held.enter_context(RunFolder(run_dir).lock())
                 return _train_locked(args, run_dir)
-        except (ConfigError, CheckpointError, RunLocked, ExecutorLoadError) as error:
+        except (ConfigError, CheckpointError, RunLocked, ExecutorLoadError, OtherProcessFailed) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:

@@ -4,15 +4,20 @@ Every process computes, process 0 alone writes the run folder, and a stop asked 
 process stops both at the same checkpoint, from which both resume.
 """
 
+import contextlib
 import json
 import os
 import socket
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
 from tiny_runs import saved_steps
+
+HOLD_RUN_FOLDER = Path(__file__).parent / "scripts" / "hold_run_folder.py"
 
 pytestmark = pytest.mark.slow  # Five training commands, two of them in two processes at once.
 
@@ -24,36 +29,46 @@ ARGS = [
 
 
 def free_port() -> int:
+    """A TCP port of localhost that nothing listens on now: the coordinator's."""
     with socket.socket() as probe:
         probe.bind(("localhost", 0))
         return probe.getsockname()[1]
 
 
-def train(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "cnap_jax.train", *args], env=dict(os.environ, JAX_PLATFORMS="cpu", **(env or {})),
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
+def run_commands(commands: list[tuple[list[str], dict[str, str]]], log_dir: Path, timeout: float = 300) -> list[tuple[int, str]]:
+    """Runs `python -m cnap_jax.train ARGS` for each (ARGS, environment) at once; their exit codes and outputs.
+
+    Outputs go to files, so that no process waits on a full pipe; all are killed if any outlives `timeout`.
+    """
+    logs = [log_dir / f"process_{index}.log" for index in range(len(commands))]
+    with contextlib.ExitStack() as files:
+        processes = [
+            subprocess.Popen([sys.executable, "-m", "cnap_jax.train", *args], env=dict(os.environ, JAX_PLATFORMS="cpu", **env),
+                             stdout=files.enter_context(log.open("w")), stderr=subprocess.STDOUT)
+            for (args, env), log in zip(commands, logs)
+        ]
+        deadline = time.monotonic() + timeout
+        try:
+            codes = [process.wait(timeout=max(deadline - time.monotonic(), 1)) for process in processes]
+        finally:
+            for process in processes:
+                process.kill()
+    return [(code, log.read_text()) for code, log in zip(codes, logs)]
 
 
-def finish(process: subprocess.Popen) -> tuple[int, str]:
-    output, _ = process.communicate(timeout=600)
-    return process.returncode, output
-
-
-def train_two_processes(*per_process_args: list[str]) -> list[tuple[int, str]]:
-    """Runs `python -m cnap_jax.train` as processes 0 and 1 of one distributed run; their exit codes and outputs."""
+def train_two_processes(log_dir: Path, *per_process_args: list[str]) -> list[tuple[int, str]]:
+    """Processes 0 and 1 of one distributed run, each with its arguments: their exit codes and outputs."""
     address = f"localhost:{free_port()}"
-    processes = [
-        train(*args, env=dict(JAX_COORDINATOR_ADDRESS=address, JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(index)))
+    return run_commands([
+        (args, dict(JAX_COORDINATOR_ADDRESS=address, JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(index)))
         for index, args in enumerate(per_process_args)
-    ]
-    return [finish(process) for process in processes]
+    ], log_dir)
 
 
-def train_one_process_two_devices(*args: str) -> tuple[int, str]:
+def train_one_process_two_devices(log_dir: Path, *args: str) -> tuple[int, str]:
+    """The same command in one process that has two virtual CPU devices."""
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
-    return finish(train(*args, env=dict(XLA_FLAGS=flags)))
+    return run_commands([(list(args), dict(XLA_FLAGS=flags))], log_dir)[0]
 
 
 def assert_same_run(run_dir, reference_dir):
@@ -65,9 +80,9 @@ def assert_same_run(run_dir, reference_dir):
 @pytest.mark.parametrize("agent, parallel", [("cnap", "data"), ("ppo", "seeds")])
 def test_two_processes_train_what_one_process_on_two_devices_trains(tmp_path, agent, parallel):
     run = [*ARGS, "--agent", agent, "--parallel", parallel, "--out", str(tmp_path)]
-    results = train_two_processes([*run, "--name", "two"], [*run, "--name", "two"])
+    results = train_two_processes(tmp_path, [*run, "--name", "two"], [*run, "--name", "two"])
     assert [code for code, _ in results] == [0, 0], results
-    assert train_one_process_two_devices(*run, "--name", "one")[0] == 0
+    assert train_one_process_two_devices(tmp_path, *run, "--name", "one")[0] == 0
     assert_same_run(tmp_path / "two", tmp_path / "one")
     processes = (tmp_path / "two" / "processes.jsonl").read_text().splitlines()
     assert len(processes) == 1  # Written by process 0 alone.
@@ -76,19 +91,40 @@ def test_two_processes_train_what_one_process_on_two_devices_trains(tmp_path, ag
 
 def test_a_stop_asked_by_one_process_stops_both_and_both_resume(tmp_path):
     run = [*ARGS, "--out", str(tmp_path), "--name", "two"]
-    results = train_two_processes(run, [*run, "--time-limit", "0.001"])
+    results = train_two_processes(tmp_path, run, [*run, "--time-limit", "0.001"])
     assert [code for code, _ in results] == [124, 124], results
     assert all("stopped by the time limit after update 0" in output for _, output in results)
     assert saved_steps(tmp_path / "two") == [0]
     resume = ["--resume", str(tmp_path / "two"), "--devices", "0"]
-    assert [code for code, _ in train_two_processes(resume, resume)] == [0, 0]
-    assert train_one_process_two_devices(*ARGS, "--out", str(tmp_path), "--name", "one")[0] == 0
+    assert [code for code, _ in train_two_processes(tmp_path, resume, resume)] == [0, 0]
+    assert train_one_process_two_devices(tmp_path, *ARGS, "--out", str(tmp_path), "--name", "one")[0] == 0
     assert_same_run(tmp_path / "two", tmp_path / "one")
 
 
 def test_a_multihost_run_on_some_devices_only_is_refused(tmp_path):
     run = [*ARGS[:-2], "--devices", "1", "--out", str(tmp_path), "--name", "two"]
-    results = train_two_processes(run, run)
+    results = train_two_processes(tmp_path, run, run)
     assert [code for code, _ in results] == [2, 2]
     assert all("error: a run of 2 processes trains on the devices of all of them: pass --devices 0." in output for _, output in results)
     assert not (tmp_path / "two").exists()
+
+
+def test_processes_naming_different_run_folders_are_refused(tmp_path):
+    run = [*ARGS, "--out", str(tmp_path / "runs")]
+    results = train_two_processes(tmp_path, [*run, "--name", "a"], [*run, "--name", "b"])
+    assert [code for code, _ in results] == [2, 2]
+    assert all("error: the processes of this run name different run folders" in output for _, output in results)
+    assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
+
+
+def test_a_run_folder_in_use_stops_every_process_in_one_sentence(tmp_path):
+    run_dir = tmp_path / "runs" / "two"
+    holder = subprocess.Popen([sys.executable, str(HOLD_RUN_FOLDER), str(run_dir)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        results = train_two_processes(tmp_path, *[[*ARGS, "--out", str(tmp_path / "runs"), "--name", "two"]] * 2)
+    finally:
+        holder.kill()
+    assert [code for code, _ in results] == [2, 2], results
+    assert f"error: {run_dir} is in use" in results[0][1]
+    assert "error: process 0 of this run failed to lock the run folder; its output says why." in results[1][1]

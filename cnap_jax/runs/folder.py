@@ -45,7 +45,7 @@ class RunFolder:
 
     @property
     def processes_path(self) -> Path:
-        """One JSON line per training process of the run: a run resumed on other machines says so, and how each spent its seconds."""
+        """One JSON line per training command of the run (of a multi-host run, its process 0's): a run resumed on other machines says so, and how each spent its seconds."""
         return self.path / "processes.jsonl"
 
     @property

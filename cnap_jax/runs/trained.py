@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import stat
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -70,9 +71,15 @@ def _executor_files(config: TrainConfig) -> tuple:
     """Path, size and modification time of each file in a CNAP config's executor folder; () for PPO."""
     if config.agent.kind != "cnap":
         return ()
-    folder = executor_folder(config.agent.executor)
-    files = sorted(path for path in folder.rglob("*") if path.is_file())
-    return tuple((str(path), path.stat().st_size, path.stat().st_mtime_ns) for path in files)
+    stamps = []
+    for path in sorted(executor_folder(config.agent.executor).rglob("*")):
+        try:
+            status = path.stat()
+        except FileNotFoundError:  # Removed since it was listed: loading the executor tells.
+            continue
+        if stat.S_ISREG(status.st_mode):
+            stamps.append((str(path), status.st_size, status.st_mtime_ns))
+    return tuple(stamps)
 
 
 def abstract_train_state(config: TrainConfig) -> TrainState:

@@ -20,9 +20,9 @@ from cnap_jax.runs.trained import eval_keys, train_keys
 from cnap_jax.training.checkpoints import Checkpoint, CheckpointSettings, RunCheckpointer
 from cnap_jax.training.chunked import ChunkCallbacks, ChunkProgress, NonFiniteError, train_in_chunks
 from cnap_jax.training.loop import Trainer
-from cnap_jax.training.metrics_log import RunLogger, SilentLogger
+from cnap_jax.training.metrics_log import Logger, RunLogger, SilentLogger
 from cnap_jax.training.normalization import RunningMeanStd
-from cnap_jax.training.parallel import Layout, is_writer, make_layout, make_mesh, to_host
+from cnap_jax.training.parallel import Layout, failing_together, is_writer, make_layout, make_mesh, to_host
 from cnap_jax.training.records import TrainState
 from cnap_jax.training.stopping import StopRequests, stop_if_requested, stop_requests
 
@@ -61,20 +61,23 @@ def train_run(
     folder = RunFolder(Path(run_dir).absolute())
     resumed_at_update = 0 if resume is None else resume.step
     writer = is_writer()
-    if writer:
-        folder.create()
-        if resume is None:
-            folder.write_config(config)
-        folder.record_process(resumed_at_update, executor_checksum(trainer.agent))
+    with failing_together("to write the run folder"):
+        if writer:
+            folder.create()
+            if resume is None:
+                folder.write_config(config)
+            folder.record_process(resumed_at_update, executor_checksum(trainer.agent))
     keys = train_keys(config)
     layout = make_layout(trainer, keys, make_mesh(devices), parallel)
     checkpointer = RunCheckpointer(folder.path, config, settings)
     try:
-        logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project) if writer else SilentLogger()
+        with failing_together("to open the run's logs"):
+            logger = RunLogger(folder.path, config, None if resume is None else resume.step, wandb_project) if writer else SilentLogger()
     except BaseException as error:
         close_all((checkpointer.close,), error)
         raise
     phases = PhaseSeconds()
+    record_seconds = (lambda: folder.record_process_seconds(phases),) if writer else ()
     try:
         with stop_requests(time_limit) as stop:
             with phases.timed("initialize"):
@@ -86,10 +89,9 @@ def train_run(
             returns = _evaluate(trainer, params, obs_stats)
         logger.log_eval(returns, config.ppo.num_updates)
     except BaseException as error:
-        close_all((checkpointer.close, logger.close, lambda: _record_seconds(folder, phases)), error)
+        close_all((checkpointer.close, logger.close, *record_seconds), error)
         raise
-    close_all((checkpointer.close, logger.close))
-    _record_seconds(folder, phases)
+    close_all((checkpointer.close, logger.close, *record_seconds))
     folder.export_params(params, obs_stats)  # By every process: orbax's save is a collective, process 0 writes.
     # eval.json last: it marks the run finished, so a failure before it leaves a run that --resume completes.
     if writer:
@@ -97,12 +99,6 @@ def train_run(
         folder.write_eval(returns, config.seeds_by_sampler(), train_seconds, resumed_at_update)
         print(f"trained in {train_seconds:.1f} s; run folder: {folder.path}")
     return states, returns
-
-
-def _record_seconds(folder: RunFolder, phases: PhaseSeconds) -> None:
-    """Adds this process's phase seconds to processes.jsonl, if this process writes the run folder."""
-    if is_writer():
-        folder.record_process_seconds(phases)
 
 
 def _initial_states(
@@ -119,7 +115,7 @@ def _initial_states(
 
 
 def _train(
-    trainer: Trainer, states: TrainState, layout: Layout, checkpointer: RunCheckpointer, logger: RunLogger, stop: StopRequests
+    trainer: Trainer, states: TrainState, layout: Layout, checkpointer: RunCheckpointer, logger: Logger, stop: StopRequests
 ) -> tuple[TrainState, float]:
     """`train_in_chunks` with the command's callbacks: checkpoints, metrics, a progress bar and stop requests.
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -165,8 +166,18 @@ def _start_wandb(run_dir: Path, config: TrainConfig, project: str):
     )
 
 
+class Logger(typing.Protocol):
+    """What training logs to: `RunLogger`, or `SilentLogger` on the processes of a multi-host run that do not write."""
+
+    def log_updates(self, metrics: dict[str, np.ndarray], first_update: int) -> None: ...
+
+    def log_eval(self, returns: dict[str, np.ndarray], update: int) -> None: ...
+
+    def close(self) -> None: ...
+
+
 class SilentLogger:
-    """`RunLogger`'s methods, logging nothing: the other processes of a multi-host run, whose process 0 logs."""
+    """A `Logger` that logs nothing: the processes of a multi-host run other than process 0, which logs."""
 
     def log_updates(self, metrics: dict[str, np.ndarray], first_update: int) -> None:
         del metrics, first_update

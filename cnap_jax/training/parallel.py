@@ -13,15 +13,17 @@ one device, with `jax.sharding` annotations on its inputs and outputs, and XLA p
 
 A single device is the mesh of size 1. Several hosts: call `initialize_distributed()` first
 (every process runs the same command), then the mesh spans every host's devices. Every process
-computes; process 0 alone writes the run folder (`is_writer`), and arrays come to the host
-through `to_host`, which gathers what other processes hold.
+computes; process 0 alone writes the run folder (`is_writer`), arrays come to the host through
+`to_host`, which gathers what other processes hold, and a step that may fail on one process
+alone runs in `failing_together`, so that all of them stop.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import jax
@@ -66,16 +68,57 @@ def is_writer() -> bool:
 
 
 def to_host(tree: Any) -> Any:
-    """`tree`'s arrays as NumPy arrays whole, on every process; of a multi-host run, gathered from every host."""
+    """The training program's arrays in `tree` as NumPy arrays, whole on every process (gathered from every host)."""
     if jax.process_count() == 1:
         return jax.device_get(tree)
     return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def gather_from_processes(value: np.ndarray) -> np.ndarray:
+    """Every process's `value` `[...]` stacked by process index `[P, ...]`, on every process: a barrier too."""
+    if jax.process_count() == 1:
+        return value[None]
+    return np.asarray(multihost_utils.process_allgather(value, tiled=False))
 
 
 def sync_processes(name: str) -> None:
     """Waits until every process of a multi-host run reaches the barrier `name`; at once with one process."""
     if jax.process_count() > 1:
         multihost_utils.sync_global_devices(name)
+
+
+def gather_text(text: str, max_bytes: int = 4096) -> list[str]:
+    """Every process's `text` (at most `max_bytes` in UTF-8), by process index, on every process."""
+    encoded = text.encode()
+    if len(encoded) > max_bytes:
+        raise ValueError(f"{len(encoded)} bytes of text, more than the {max_bytes} that gather_text sends.")
+    padded = np.zeros(max_bytes + 1, np.int32)  # The last entry holds the length.
+    padded[:len(encoded)] = np.frombuffer(encoded, np.uint8)
+    padded[-1] = len(encoded)
+    return [bytes(row[:row[-1]].astype(np.uint8)).decode() for row in gather_from_processes(padded)]
+
+
+class OtherProcessFailed(Exception):
+    """Another process of the multi-host run stopped with an error; its own output says which."""
+
+
+@contextlib.contextmanager
+def failing_together(stage: str) -> Iterator[None]:
+    """Runs the block on every process; if it raises on any process of a multi-host run, it raises on all.
+
+    The processes compute together, so one that stopped alone would leave the others waiting
+    for it at their next collective. Here each raises instead: its own error, or
+    `OtherProcessFailed` naming the first process that failed `stage`. The block's end is a
+    barrier.
+    """
+    try:
+        yield
+    except BaseException:
+        gather_from_processes(np.array(True))
+        raise
+    failed = np.flatnonzero(gather_from_processes(np.array(False)))
+    if failed.size:
+        raise OtherProcessFailed(f"process {failed[0]} of this run failed {stage}; its output says why.")
 
 
 def make_mesh(num_devices: int = 0) -> Mesh:

@@ -4,7 +4,9 @@ Schedulers send SIGTERM some time before they kill a job, and Ctrl-C sends SIGIN
 one, or a time limit about to run out, asks training to stop; the training loop checks
 between jitted chunks, saves a checkpoint and raises `TrainingStopped`, whose message names
 the checkpoint and the command that continues the run. A second SIGINT interrupts at once
-(`KeyboardInterrupt`), for a user who will not wait for the chunk in flight.
+(`KeyboardInterrupt`), for a user who will not wait for the chunk in flight. A multi-host run
+stops where any of its processes asks (`agreed_reason`); a second SIGINT there ends only the
+process that receives it, and the others wait for it until jax's coordination times out.
 
 Exit codes follow the shell's 128 + signal convention (143 for SIGTERM, 130 for SIGINT); a
 time limit exits with 124, as `timeout(1)` does, so that a job script can tell "continue me"
@@ -21,11 +23,10 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-import jax
 import numpy as np
 
 from cnap_jax.training.checkpoints import RunCheckpointer
-from cnap_jax.training.parallel import to_host
+from cnap_jax.training.parallel import gather_from_processes, to_host
 
 TIME_LIMIT_EXIT_CODE = 124
 
@@ -75,12 +76,12 @@ def _stop_reason(exit_code: int) -> tuple[str, int]:
 
 
 def agreed_reason(requested: tuple[str, int] | None) -> tuple[str, int] | None:
-    """The stop that the first process asking for one asks for, the same on every process of a multi-host run.
+    """The stop that the lowest-indexed process asking for one asks for, the same on every process of a multi-host run.
 
     The processes of a run compute together, so they stop together: one that stopped alone
     would leave the others waiting for it.
     """
-    exit_codes = to_host(np.array([0 if requested is None else requested[1]], np.int32))
+    exit_codes = gather_from_processes(np.array(0 if requested is None else requested[1], np.int32))
     return next((_stop_reason(int(code)) for code in exit_codes if code), None)
 
 
@@ -116,9 +117,7 @@ def stop_if_requested(stop: StopRequests, next_chunk_seconds: float, states: Any
       states: the train states after the last chunk.
       checkpointer: the run's; the states are saved unless they already are.
     """
-    requested = stop.reason(next_chunk_seconds)
-    if jax.process_count() > 1:
-        requested = agreed_reason(requested)
+    requested = agreed_reason(stop.reason(next_chunk_seconds))
     if requested is None:
         return
     reason, exit_code = requested
