@@ -1,7 +1,8 @@
 """A run of two processes (jax.distributed on this CPU, one device each) equals one process on two devices.
 
 Every process computes, process 0 alone writes the run folder, and a stop asked for by one
-process stops both at the same checkpoint, from which both resume.
+process stops both at the same checkpoint, from which both resume (slow). A failure on one
+process, or settings the processes disagree on, stop both in one sentence each.
 """
 
 import contextlib
@@ -18,8 +19,6 @@ import pytest
 from tiny_runs import saved_steps
 
 HOLD_RUN_FOLDER = Path(__file__).parent / "scripts" / "hold_run_folder.py"
-
-pytestmark = pytest.mark.slow  # Five training commands, two of them in two processes at once.
 
 ARGS = [
     "--env", "mountaincar", "--seeds", "2", "--total-steps", "128", "--num-envs", "2", "--unroll-length", "16",
@@ -77,6 +76,7 @@ def assert_same_run(run_dir, reference_dir):
     assert (evaluation["greedy"], evaluation["sampled"]) == (reference["greedy"], reference["sampled"])
 
 
+@pytest.mark.slow  # Two training commands each, one of them in two processes at once.
 @pytest.mark.parametrize("agent, parallel", [("cnap", "data"), ("ppo", "seeds")])
 def test_two_processes_train_what_one_process_on_two_devices_trains(tmp_path, agent, parallel):
     run = [*ARGS, "--agent", agent, "--parallel", parallel, "--out", str(tmp_path)]
@@ -89,6 +89,7 @@ def test_two_processes_train_what_one_process_on_two_devices_trains(tmp_path, ag
     assert (tmp_path / "two" / "params").is_dir()
 
 
+@pytest.mark.slow  # Three training commands, two of them in two processes at once.
 def test_a_stop_asked_by_one_process_stops_both_and_both_resume(tmp_path):
     run = [*ARGS, "--out", str(tmp_path), "--name", "two"]
     results = train_two_processes(tmp_path, run, [*run, "--time-limit", "0.001"])
