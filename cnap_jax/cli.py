@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
 import importlib.util
+import json
 import signal
 import sys
 import time
@@ -47,7 +49,14 @@ from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_lock import RunLocked
 from cnap_jax.runs.trained import abstract_train_state, check_executor_unchanged, trainer_for
 from cnap_jax.runs.training_run import train_run
-from cnap_jax.training.checkpoints import Checkpoint, CheckpointError, CheckpointSettings, restore_latest, set_aside
+from cnap_jax.training.checkpoints import (
+    Checkpoint,
+    CheckpointError,
+    CheckpointSettings,
+    config_to_json,
+    restore_latest,
+    set_aside,
+)
 from cnap_jax.training.chunked import NonFiniteError, chunk_size
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.memory_estimate import check_fits
@@ -59,7 +68,6 @@ from cnap_jax.training.parallel import (
     initialize_distributed,
     is_writer,
     make_mesh,
-    sync_processes,
 )
 from cnap_jax.training.stopping import RESUME_COMMAND, TrainingStopped
 from cnap_jax.validation import validate
@@ -240,8 +248,9 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
     Raises:
       CheckpointError: the run folder holds something already (its lock file aside).
     """
-    config = config_from_args(args)
-    trainer = trainer_for(config)
+    with failing_together("to build the agent"):
+        config = config_from_args(args)
+        trainer = trainer_for(config)
     run_dir = run_dir or new_run_dir(args)
     folder = RunFolder(run_dir)
     with failing_together("to clear the run folder"):
@@ -249,11 +258,11 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
             # Killed before it saved update 0 (SIGKILL skips the clean-up of _train_locked); the writer holds the lock.
             print(f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew.")
             folder.clear()
-    if folder.checkpoints_path.exists():
-        raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
-    if folder.holds_files():
-        raise CheckpointError(f"{run_dir} exists and is not empty; choose another --name or --out.")
-    sync_processes("cnap_jax: new run folder checked")  # Before process 0 writes it.
+    with failing_together("to check the run folder"):  # Its end: before process 0 writes the folder.
+        if folder.checkpoints_path.exists():
+            raise CheckpointError(f"{run_dir} already holds a run; continue it with --resume {run_dir} or choose another --name.")
+        if folder.holds_files():
+            raise CheckpointError(f"{run_dir} exists and is not empty; choose another --name or --out.")
     settings = CheckpointSettings(
         every=args.checkpoint_every or chunk_size(config.ppo.num_updates),
         keep=args.keep_checkpoints or DEFAULT_KEEP_CHECKPOINTS,
@@ -262,15 +271,15 @@ def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Train
 
 
 def prepare_resume(args: TrainArgs) -> tuple[Trainer, Path, CheckpointSettings, Checkpoint]:
-    requested = config_from_args(args) if args.env is not None else None
     run_dir = args.resume.absolute()
-    check_executor_unchanged(RunFolder(run_dir))
-    checkpoint = restore_latest(run_dir, abstract_train_state, requested)
-    config = checkpoint.config
-    if args.eval_episodes is not None:
-        config = dataclasses.replace(config, eval_episodes=args.eval_episodes)
-    trainer = trainer_for(config)
-    sync_processes("cnap_jax: checkpoints read")  # Before process 0 moves the rejected ones.
+    with failing_together("to read the run's checkpoints"):  # Its end: before process 0 moves the rejected ones.
+        requested = config_from_args(args) if args.env is not None else None
+        check_executor_unchanged(RunFolder(run_dir))
+        checkpoint = restore_latest(run_dir, abstract_train_state, requested)
+        config = checkpoint.config
+        if args.eval_episodes is not None:
+            config = dataclasses.replace(config, eval_episodes=args.eval_episodes)
+        trainer = trainer_for(config)
     with failing_together("to set the unusable checkpoints aside"):  # Its end: before any process lists the steps again.
         if checkpoint.rejected and is_writer():
             moved = set_aside(run_dir, [step for step, _ in checkpoint.rejected])
@@ -321,8 +330,9 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
             return 0
     else:
         trainer, run_dir, settings = prepare_new_run(args, run_dir)
-    check_divisible(trainer, make_mesh(args.devices), args.parallel)
-    check_fits(trainer, args.devices or jax.device_count())
+    with failing_together("to check the devices"):
+        check_divisible(trainer, make_mesh(args.devices), args.parallel)
+        check_fits(trainer, args.devices or jax.device_count())
     _print_header(trainer, args)
     if resume is not None:
         print(f"resuming {run_dir} from checkpoint {resume.step} of {trainer.config.ppo.num_updates} updates")
@@ -365,9 +375,18 @@ def check_arguments(args: TrainArgs) -> Path:
     """Checks what needs neither a trainer nor a compilation; returns the run folder to lock.
 
     Raises:
-      ConfigError: a flag is invalid, or --out cannot hold a run folder.
+      ConfigError: a flag is invalid, --out cannot hold a run folder, or the processes of a
+        multi-host run were given different settings.
       CheckpointError: --resume names no folder.
+      OtherProcessFailed: another process of a multi-host run failed these checks.
     """
+    with failing_together("to check its arguments"):
+        run_dir = _check_arguments_here(args)
+    return run_dir if args.resume is not None else agreed_run_dir(args, run_dir)
+
+
+def _check_arguments_here(args: TrainArgs) -> Path:
+    """`check_arguments` on this process alone: the run folder it names."""
     if args.wandb and importlib.util.find_spec("wandb") is None:
         raise ConfigError("--wandb needs the wandb package: pip install wandb, or drop --wandb.")
     if jax.process_count() > 1 and args.devices not in (0, jax.device_count()):
@@ -383,21 +402,24 @@ def check_arguments(args: TrainArgs) -> Path:
             raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
         return args.resume.absolute()
     check_writable_folder(args.out)
-    return agreed_run_dir(args, new_run_dir(args))
+    return new_run_dir(args)
 
 
 def agreed_run_dir(args: TrainArgs, run_dir: Path) -> Path:
     """The new run folder of every process of a multi-host run: process 0's, whose clock names it unless --name does.
 
     Raises:
-      ConfigError: the processes' --out or --name differ.
+      ConfigError: the processes' --out, --name or training settings differ.
     """
-    run_dirs = [Path(text) for text in gather_text(str(run_dir))]
-    differ = {path.parent if args.name is None else path for path in run_dirs}
-    if len(differ) > 1:
-        raise ConfigError(f"the processes of this run name different run folders ({', '.join(map(str, sorted(differ)))}); "
+    settings = hashlib.sha256(json.dumps(config_to_json(config_from_args(args)), sort_keys=True).encode()).hexdigest()
+    gathered = [text.split("\n") for text in gather_text(f"{settings}\n{run_dir}")]
+    named_folders = {Path(folder).parent if args.name is None else Path(folder) for _, folder in gathered}
+    if len(named_folders) > 1:
+        raise ConfigError(f"the processes of this run name different run folders ({', '.join(map(str, sorted(named_folders)))}); "
                           "give every process the same --out and --name.")
-    return run_dirs[0]
+    if len({digest for digest, _ in gathered}) > 1:
+        raise ConfigError("the processes of this run were given different training settings; give every process the same command.")
+    return Path(gathered[0][1])
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -19,6 +19,8 @@ import pytest
 from tiny_runs import saved_steps
 
 HOLD_RUN_FOLDER = Path(__file__).parent / "scripts" / "hold_run_folder.py"
+TRAIN = ("-m", "cnap_jax.train")
+FAIL_ON_ONE_PROCESS = str(Path(__file__).parent / "scripts" / "fail_on_one_process.py")
 
 ARGS = [
     "--env", "mountaincar", "--seeds", "2", "--total-steps", "128", "--num-envs", "2", "--unroll-length", "16",
@@ -35,14 +37,14 @@ def free_port() -> int:
 
 
 def run_commands(commands: list[tuple[list[str], dict[str, str]]], log_dir: Path, timeout: float = 300) -> list[tuple[int, str]]:
-    """Runs `python -m cnap_jax.train ARGS` for each (ARGS, environment) at once; their exit codes and outputs.
+    """Runs `python ARGS` for each (ARGS, environment) at once; their exit codes and outputs.
 
     Outputs go to files, so that no process waits on a full pipe; all are killed if any outlives `timeout`.
     """
     logs = [log_dir / f"process_{index}.log" for index in range(len(commands))]
     with contextlib.ExitStack() as files:
         processes = [
-            subprocess.Popen([sys.executable, "-m", "cnap_jax.train", *args], env=dict(os.environ, JAX_PLATFORMS="cpu", **env),
+            subprocess.Popen([sys.executable, *args], env=dict(os.environ, JAX_PLATFORMS="cpu", **env),
                              stdout=files.enter_context(log.open("w")), stderr=subprocess.STDOUT)
             for (args, env), log in zip(commands, logs)
         ]
@@ -55,11 +57,11 @@ def run_commands(commands: list[tuple[list[str], dict[str, str]]], log_dir: Path
     return [(code, log.read_text()) for code, log in zip(codes, logs)]
 
 
-def train_two_processes(log_dir: Path, *per_process_args: list[str]) -> list[tuple[int, str]]:
-    """Processes 0 and 1 of one distributed run, each with its arguments: their exit codes and outputs."""
+def train_two_processes(log_dir: Path, *per_process_args: list[str], program: tuple[str, ...] = TRAIN) -> list[tuple[int, str]]:
+    """Processes 0 and 1 of one distributed run of `program`, each with its arguments: their exit codes and outputs."""
     address = f"localhost:{free_port()}"
     return run_commands([
-        (args, dict(JAX_COORDINATOR_ADDRESS=address, JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(index)))
+        ([*program, *args], dict(JAX_COORDINATOR_ADDRESS=address, JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(index)))
         for index, args in enumerate(per_process_args)
     ], log_dir)
 
@@ -67,7 +69,7 @@ def train_two_processes(log_dir: Path, *per_process_args: list[str]) -> list[tup
 def train_one_process_two_devices(log_dir: Path, *args: str) -> tuple[int, str]:
     """The same command in one process that has two virtual CPU devices."""
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
-    return run_commands([(list(args), dict(XLA_FLAGS=flags))], log_dir)[0]
+    return run_commands([([*TRAIN, *args], dict(XLA_FLAGS=flags))], log_dir)[0]
 
 
 def assert_same_run(run_dir, reference_dir):
@@ -129,3 +131,20 @@ def test_a_run_folder_in_use_stops_every_process_in_one_sentence(tmp_path):
     assert [code for code, _ in results] == [2, 2], results
     assert f"error: {run_dir} is in use" in results[0][1]
     assert "error: process 0 of this run failed to lock the run folder; its output says why." in results[1][1]
+
+
+def test_a_check_failing_on_one_process_stops_both_in_one_sentence(tmp_path):
+    run = [*ARGS, "--out", str(tmp_path / "runs"), "--name", "two"]
+    results = train_two_processes(tmp_path, run, run, program=(FAIL_ON_ONE_PROCESS, "check_fits", "1"))
+    assert [code for code, _ in results] == [2, 2], results
+    assert "error: process 1 of this run failed to check the devices; its output says why." in results[0][1]
+    assert "error: the devices are too small (injected)." in results[1][1]
+
+
+@pytest.mark.slow  # Compiles the training program in two processes.
+def test_a_write_failing_on_process_0_during_training_stops_both(tmp_path):
+    run = [*ARGS, "--out", str(tmp_path / "runs"), "--name", "two"]
+    results = train_two_processes(tmp_path, run, run, program=(FAIL_ON_ONE_PROCESS, "log_updates", "0"))
+    assert results[0][0] != 0 and "error: the disk is full" in results[0][1], results[0]
+    assert results[1][0] == 2 and "error: process 0 of this run failed to log the metrics; its output says why." in results[1][1]
+    assert saved_steps(tmp_path / "runs" / "two") == [0, 2]  # Chunks of one update: the third failed; kept for --resume.

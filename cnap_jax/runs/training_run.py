@@ -22,7 +22,7 @@ from cnap_jax.training.chunked import ChunkCallbacks, ChunkProgress, NonFiniteEr
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.metrics_log import Logger, RunLogger, SilentLogger
 from cnap_jax.training.normalization import RunningMeanStd
-from cnap_jax.training.parallel import Layout, failing_together, is_writer, make_layout, make_mesh, to_host
+from cnap_jax.training.parallel import Layout, failing_together, is_writer, local_arrays, make_layout, make_mesh
 from cnap_jax.training.records import TrainState
 from cnap_jax.training.stopping import StopRequests, stop_if_requested, stop_requests
 
@@ -85,13 +85,15 @@ def train_run(
             with phases.timed("train"):
                 states, train_seconds = _train(trainer, states, layout, checkpointer, logger, stop)
         with phases.timed("evaluate"):
-            params, obs_stats = to_host((states.params, states.obs_stats))
+            params, obs_stats = local_arrays((states.params, states.obs_stats))
             returns = _evaluate(trainer, params, obs_stats)
-        logger.log_eval(returns, config.ppo.num_updates)
+        with failing_together("to log the evaluation"):
+            logger.log_eval(returns, config.ppo.num_updates)
     except BaseException as error:
         close_all((checkpointer.close, logger.close, *record_seconds), error)
         raise
-    close_all((checkpointer.close, logger.close, *record_seconds))
+    with failing_together("to finish the checkpoints and logs"):
+        close_all((checkpointer.close, logger.close, *record_seconds))
     folder.export_params(params, obs_stats)  # By every process: orbax's save is a collective, process 0 writes.
     # eval.json last: it marks the run finished, so a failure before it leaves a run that --resume completes.
     if writer:
@@ -127,7 +129,8 @@ def _train(
 
         def on_chunk(first_update: int, metrics: dict[str, np.ndarray], seconds: float) -> None:
             progress.report_chunk(first_update, seconds)
-            logger.log_updates(metrics, first_update)
+            with failing_together("to log the metrics"):
+                logger.log_updates(metrics, first_update)
 
         callbacks = ChunkCallbacks(
             at_boundary=lambda states, next_chunk_seconds: stop_if_requested(stop, next_chunk_seconds, states, checkpointer),

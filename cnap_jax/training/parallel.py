@@ -14,8 +14,10 @@ one device, with `jax.sharding` annotations on its inputs and outputs, and XLA p
 A single device is the mesh of size 1. Several hosts: call `initialize_distributed()` first
 (every process runs the same command), then the mesh spans every host's devices. Every process
 computes; process 0 alone writes the run folder (`is_writer`), arrays come to the host through
-`to_host`, which gathers what other processes hold, and a step that may fail on one process
-alone runs in `failing_together`, so that all of them stop.
+`to_host`, which gathers what other processes hold, and the steps that may fail on one process
+alone (the checks, loading, the run folder's files and logs) run in `failing_together`, so that
+all of them stop. A failure inside a collective (a checkpoint that one process fails to write)
+still leaves the others waiting, until jax's coordination service times out.
 """
 
 from __future__ import annotations
@@ -81,21 +83,22 @@ def gather_from_processes(value: np.ndarray) -> np.ndarray:
     return np.asarray(multihost_utils.process_allgather(value, tiled=False))
 
 
-def sync_processes(name: str) -> None:
-    """Waits until every process of a multi-host run reaches the barrier `name`; at once with one process."""
-    if jax.process_count() > 1:
-        multihost_utils.sync_global_devices(name)
-
-
 def gather_text(text: str, max_bytes: int = 4096) -> list[str]:
-    """Every process's `text` (at most `max_bytes` in UTF-8), by process index, on every process."""
-    encoded = text.encode()
+    """Every process's `text` (a path's bytes too; at most `max_bytes` of a multi-host run's), by process index."""
+    if jax.process_count() == 1:
+        return [text]
+    encoded = os.fsencode(text)
     if len(encoded) > max_bytes:
         raise ValueError(f"{len(encoded)} bytes of text, more than the {max_bytes} that gather_text sends.")
     padded = np.zeros(max_bytes + 1, np.int32)  # The last entry holds the length.
     padded[:len(encoded)] = np.frombuffer(encoded, np.uint8)
     padded[-1] = len(encoded)
-    return [bytes(row[:row[-1]].astype(np.uint8)).decode() for row in gather_from_processes(padded)]
+    return [os.fsdecode(bytes(row[:row[-1]].astype(np.uint8))) for row in gather_from_processes(padded)]
+
+
+def local_arrays(tree: Any) -> Any:
+    """`tree` as a program of this process alone can read it: itself with one process, `to_host(tree)` with several."""
+    return tree if jax.process_count() == 1 else to_host(tree)
 
 
 class OtherProcessFailed(Exception):

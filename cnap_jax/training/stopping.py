@@ -5,8 +5,9 @@ one, or a time limit about to run out, asks training to stop; the training loop 
 between jitted chunks, saves a checkpoint and raises `TrainingStopped`, whose message names
 the checkpoint and the command that continues the run. A second SIGINT interrupts at once
 (`KeyboardInterrupt`), for a user who will not wait for the chunk in flight. A multi-host run
-stops where any of its processes asks (`agreed_reason`); a second SIGINT there ends only the
-process that receives it, and the others wait for it until jax's coordination times out.
+stops where any of its processes asks (`agreed_reason`); a second SIGINT there interrupts only
+the process that receives it, and every process then waits until jax's coordination service
+times out.
 
 Exit codes follow the shell's 128 + signal convention (143 for SIGTERM, 130 for SIGINT); a
 time limit exits with 124, as `timeout(1)` does, so that a job script can tell "continue me"
