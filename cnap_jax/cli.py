@@ -382,7 +382,7 @@ def check_arguments(args: TrainArgs) -> Path:
     """
     with failing_together("to check its arguments"):
         run_dir = _check_arguments_here(args)
-    return run_dir if args.resume is not None else agreed_run_dir(args, run_dir)
+    return agreed_run_dir(args, run_dir)
 
 
 def _check_arguments_here(args: TrainArgs) -> Path:
@@ -406,17 +406,20 @@ def _check_arguments_here(args: TrainArgs) -> Path:
 
 
 def agreed_run_dir(args: TrainArgs, run_dir: Path) -> Path:
-    """The new run folder of every process of a multi-host run: process 0's, whose clock names it unless --name does.
+    """The run folder of every process of a multi-host run: process 0's, whose clock names a new one unless --name does.
 
     Raises:
-      ConfigError: the processes' --out, --name or training settings differ.
+      ConfigError: the processes' --out, --name, --resume or training settings differ.
     """
-    settings = hashlib.sha256(json.dumps(config_to_json(config_from_args(args)), sort_keys=True).encode()).hexdigest()
-    gathered = [text.split("\n") for text in gather_text(f"{settings}\n{run_dir}")]
-    named_folders = {Path(folder).parent if args.name is None else Path(folder) for _, folder in gathered}
+    config = config_from_args(args) if args.env is not None else None  # --resume alone: the checkpoint's settings.
+    settings = "" if config is None else hashlib.sha256(json.dumps(config_to_json(config), sort_keys=True).encode()).hexdigest()
+    gathered = [text.split("\n", 1) for text in gather_text(f"{settings}\n{run_dir}")]
+    clock_named = args.resume is None and args.name is None
+    named_folders = {Path(folder).parent if clock_named else Path(folder) for _, folder in gathered}
     if len(named_folders) > 1:
+        flags = "--resume" if args.resume is not None else "--out and --name"
         raise ConfigError(f"the processes of this run name different run folders ({', '.join(map(str, sorted(named_folders)))}); "
-                          "give every process the same --out and --name.")
+                          f"give every process the same {flags}.")
     if len({digest for digest, _ in gathered}) > 1:
         raise ConfigError("the processes of this run were given different training settings; give every process the same command.")
     return Path(gathered[0][1])

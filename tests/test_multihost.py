@@ -120,6 +120,16 @@ def test_processes_naming_different_run_folders_are_refused(tmp_path):
     assert not (tmp_path / "runs").exists() or not any((tmp_path / "runs").iterdir())
 
 
+def test_processes_resuming_different_run_folders_are_refused(tmp_path):
+    folders = [tmp_path / "a", tmp_path / "b"]
+    for folder in folders:
+        folder.mkdir()
+    results = train_two_processes(tmp_path, *[["--resume", str(folder), "--devices", "0"] for folder in folders])
+    assert [code for code, _ in results] == [2, 2], results
+    assert all(f"error: the processes of this run name different run folders ({folders[0]}, {folders[1]}); give every "
+               "process the same --resume." in output for _, output in results)
+
+
 def test_a_run_folder_in_use_stops_every_process_in_one_sentence(tmp_path):
     run_dir = tmp_path / "runs" / "two"
     holder = subprocess.Popen([sys.executable, str(HOLD_RUN_FOLDER), str(run_dir)], stdout=subprocess.PIPE, text=True)
