@@ -53,6 +53,7 @@ from cnap_jax.training.checkpoints import (
     Checkpoint,
     CheckpointError,
     CheckpointSettings,
+    check_holds_checkpoints,
     config_to_json,
     restore_latest,
     set_aside,
@@ -69,7 +70,7 @@ from cnap_jax.training.parallel import (
     is_writer,
     make_mesh,
 )
-from cnap_jax.training.stopping import RESUME_COMMAND, TrainingStopped
+from cnap_jax.training.stopping import RESUME_COMMAND, TIME_LIMIT_EXIT_CODE, TrainingStopped
 from cnap_jax.validation import validate
 
 DEFAULT_KEEP_CHECKPOINTS = 3
@@ -203,7 +204,8 @@ def config_from_args(args: TrainArgs) -> TrainConfig:
     agent_overrides = {
         "kind": args.agent,
         "num_bins": args.bins,
-        "executor": args.executor,
+        # Absolute, so that the run's config names the same executor from any working directory (--resume, evaluate).
+        "executor": args.executor if args.executor in (None, *SHIPPED_EXECUTORS) else str(Path(args.executor).absolute()),
         "sampler": args.sampler,
         "lane_samplers": args.lane_samplers,
         "num_neighbours": args.neighbours,
@@ -346,6 +348,11 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
         return 3
     except TrainingStopped as stopped:
         print(stopped, file=sys.stderr)
+        if stopped.exit_code == TIME_LIMIT_EXIT_CODE and resume is not None and stopped.update == resume.step:
+            # 124 asks a job script to resubmit, which would then loop without end.
+            print(f"error: the time limit of {args.time_limit:g} s ran out before this process trained an update (compiling "
+                  "takes part of it); give a longer --time-limit.", file=sys.stderr)
+            return 2
         return stopped.exit_code
     except BaseException:
         folder = RunFolder(run_dir)
@@ -394,12 +401,17 @@ def _check_arguments_here(args: TrainArgs) -> Path:
     for flag, value in (("checkpoint_every", args.checkpoint_every), ("keep_checkpoints", args.keep_checkpoints)):
         if value is not None and value < 1:
             raise ConfigError(f"{flag} must be positive; got {value}.")
+    if args.name is not None and (Path(args.name).is_absolute() or ".." in Path(args.name).parts or not args.name.strip("/.")):
+        raise ConfigError(f"--name names a folder under --out; got {args.name!r}, which leaves it or is empty.")
+    if args.time_limit is not None and not args.time_limit > 0:
+        raise ConfigError(f"time_limit must be a positive number of seconds; got {args.time_limit}.")
     if args.resume is not None:
         if args.env is None and (ignored := flags_ignored_on_resume(args)):
             raise ConfigError(f"{', '.join(ignored)} would be ignored: --resume alone keeps the run's settings; drop them, "
                               "or add --env to check them against the run's.")
         if not args.resume.is_dir():
             raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
+        check_holds_checkpoints(args.resume)  # Before the lock, whose file would be left in a folder that is no run's.
         return args.resume.absolute()
     check_writable_folder(args.out)
     return new_run_dir(args)

@@ -45,6 +45,16 @@ def test_the_ablation_flags_reach_the_config_and_cnap_only_ones_are_refused_for_
         cli.config_from_args(tyro.cli(cli.TrainArgs, args=["--env", "mountaincar", "--planning", "none"]))
 
 
+def test_a_relative_executor_path_is_kept_absolute_so_the_run_resumes_from_any_folder(tmp_path, monkeypatch):
+    (tmp_path / "my_executor").mkdir()
+    (tmp_path / "my_executor" / "manifest.json").write_text("{}")
+    monkeypatch.chdir(tmp_path)
+    args = ["--env", "mountaincar", "--agent", "cnap", "--executor", "my_executor"]
+    assert cli.config_from_args(tyro.cli(cli.TrainArgs, args=args)).agent.executor == str(tmp_path / "my_executor")
+    shipped = ["--env", "mountaincar", "--agent", "cnap", "--executor", "binary"]
+    assert cli.config_from_args(tyro.cli(cli.TrainArgs, args=shipped)).agent.executor == "binary"
+
+
 def test_the_header_says_how_total_steps_was_rounded_and_that_paper_mujoco_is_long_on_a_cpu(capsys):
     config = preset("humanoid", "paper")
     cli._print_header(SimpleNamespace(config=config), cli.TrainArgs(env="humanoid"))

@@ -67,6 +67,15 @@ def test_a_read_only_out_is_refused_before_anything_runs(tmp_path, capsys):
         (lambda tmp: ["--out", str(tmp / "file" / "runs")], lambda tmp: f"error: --out {tmp / 'file' / 'runs'}: {tmp / 'file'} is a file, not a folder; choose another --out.\n"),
         (lambda tmp: ["--resume", str(tmp / "missing")], lambda tmp: f"error: --resume {tmp / 'missing'}: there is no such folder.\n"),
         (
+            lambda tmp: ["--resume", str(tmp / "not_a_run")],
+            lambda tmp: f"error: {tmp / 'not_a_run'} holds no checkpoints/ folder: it is not a run folder of cnap_jax.train, or its run "
+            "is still starting or stopped before its first checkpoint (then start it again with the command that made it).\n",
+        ),
+        (
+            lambda tmp: ["--out", str(tmp / "runs"), "--name", "../elsewhere"],
+            lambda tmp: "error: --name names a folder under --out; got '../elsewhere', which leaves it or is empty.\n",
+        ),
+        (
             lambda tmp: ["--agent", "cnap", "--executor", str(tmp)],
             lambda tmp: "error: agent.executor must be one of erdos_renyi, binary, cartpole_tree or the directory of a pretrained executor "
             f"(with its manifest.json); got '{tmp}'.\n",
@@ -80,12 +89,14 @@ def test_a_read_only_out_is_refused_before_anything_runs(tmp_path, capsys):
             lambda tmp: "error: agent.sampler, agent.gnn_steps only apply to the cnap agent; drop them or pass --agent cnap.\n",
         ),
     ],
-    ids=["out-is-a-file", "out-under-a-file", "resume-missing", "executor-without-manifest", "infinite-coefficient", "cnap-flags-with-ppo"],
+    ids=["out-is-a-file", "out-under-a-file", "resume-missing", "resume-not-a-run", "name-outside-out", "executor-without-manifest", "infinite-coefficient", "cnap-flags-with-ppo"],
 )
 def test_bad_paths_and_settings_stop_with_one_sentence(tmp_path, capsys, arguments, message):
     (tmp_path / "file").write_text("")
+    (tmp_path / "not_a_run").mkdir()
     assert cli.main([*TINY_ARGS, *arguments(tmp_path)]) == 2
     assert capsys.readouterr().err == message(tmp_path)
+    assert sorted(path.name for path in tmp_path.rglob("*")) == ["file", "not_a_run"], "a refused command leaves no file or folder"
 
 
 def test_a_corrupt_executor_folder_is_one_sentence_and_leaves_no_run(tmp_path, capsys):

@@ -64,11 +64,19 @@ def test_a_time_limit_stops_with_a_checkpoint_and_the_resumed_run_equals_an_unin
     reference = reference_run.run_dir
     run_dir = tmp_path / "run"
     capsys.readouterr()
-    assert main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run", "--time-limit", "0"]) == TIME_LIMIT_EXIT_CODE
+    assert main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run", "--time-limit", "0"]) == 2
+    assert capsys.readouterr().err == "error: time_limit must be a positive number of seconds; got 0.0.\n"
+    assert main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run", "--time-limit", "0.001"]) == TIME_LIMIT_EXIT_CODE
     assert capsys.readouterr().err.splitlines()[-1].startswith(f"stopped by the time limit after update 0 of {NUM_UPDATES}; ")
     assert saved_steps(run_dir) == [0]
     stopped = RunFolder(run_dir).read_processes()[0]["seconds"]
     assert "evaluate" not in stopped and stopped["compile"] > 0, "the stopped process recorded its seconds up to the stop"
+    # A resumed process that trains no update is not to be resubmitted: exit 2, not 124.
+    assert main(["--resume", str(run_dir), "--time-limit", "0.001"]) == 2
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        "error: the time limit of 0.001 s ran out before this process trained an update (compiling takes part of it); "
+        "give a longer --time-limit.")
+    assert saved_steps(run_dir) == [0]
     assert main(["--resume", str(run_dir)]) == 0
     assert_trees_equal(final_state(reference), final_state(run_dir))
     assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()

@@ -252,6 +252,13 @@ _LISTING_ATTEMPTS = 5
 """How often `restore_latest` lists a run's steps again when a live run removes one while orbax lists them."""
 
 
+def check_holds_checkpoints(run_dir: Path) -> None:
+    """Raises CheckpointError, in one sentence, unless `run_dir` holds a checkpoints folder."""
+    if not (Path(run_dir) / CHECKPOINT_DIR).is_dir():
+        raise CheckpointError(f"{run_dir} holds no {CHECKPOINT_DIR}/ folder: it is not a run folder of cnap_jax.train, or its "
+                              "run is still starting or stopped before its first checkpoint (then start it again with the command that made it).")
+
+
 def restore_latest(
     run_dir: Path,
     abstract_state: Callable[[TrainConfig], Any],
@@ -272,10 +279,8 @@ def restore_latest(
     Raises:
       CheckpointError: `requested` differs from the run's configuration, or no step is usable.
     """
+    check_holds_checkpoints(run_dir)
     directory = (Path(run_dir) / CHECKPOINT_DIR).absolute()
-    if not directory.is_dir():
-        raise CheckpointError(f"{run_dir} holds no {CHECKPOINT_DIR}/ folder: it is not a run folder of cnap_jax.train, or its "
-                              "run is still starting or stopped before its first checkpoint (then start it again with the command that made it).")
     for attempt in range(_LISTING_ATTEMPTS):
         try:
             return _restore_newest_usable(directory, abstract_state, requested)

@@ -33,11 +33,12 @@ TIME_LIMIT_EXIT_CODE = 124
 
 
 class TrainingStopped(Exception):
-    """Training stopped on request after saving a checkpoint; the message says where and how to continue."""
+    """Training stopped on request after saving a checkpoint of `update`; the message says where and how to continue."""
 
-    def __init__(self, message: str, exit_code: int):
+    def __init__(self, message: str, exit_code: int, update: int):
         super().__init__(message)
         self.exit_code = exit_code
+        self.update = update
 
 
 class StopRequests:
@@ -129,4 +130,5 @@ def stop_if_requested(stop: StopRequests, next_chunk_seconds: float, states: Any
         f"stopped by {reason} after update {step} of {checkpointer.config.ppo.num_updates}; checkpoint "
         f"{checkpointer.step_path(step)} saved. Continue with: {RESUME_COMMAND} {checkpointer.directory.parent}",
         exit_code,
+        step,
     )
