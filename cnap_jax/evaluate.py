@@ -109,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     with quiet_library_noise(args.debug):
         try:
             evaluate_run(args)
-        except (CheckpointError, ExecutorLoadError) as error:
+        except (CheckpointError, ConfigError, ExecutorLoadError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         except rendering.RenderingUnavailable as error:

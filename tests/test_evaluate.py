@@ -128,3 +128,6 @@ def test_a_cnap_run_whose_executor_folder_changed_is_refused_in_one_sentence_in_
     capsys.readouterr()
     assert evaluate.main([str(run_dir), "--episodes", "1"]) == 2
     assert f"error: {run_dir} was trained with another executor than its config's ({executor}) holds now" in capsys.readouterr().err
+    shutil.rmtree(executor)
+    assert evaluate.main([str(run_dir), "--episodes", "1"]) == 2
+    assert capsys.readouterr().err.startswith("error: agent.executor must be one of ")
