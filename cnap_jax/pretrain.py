@@ -86,10 +86,23 @@ class PretrainArgs:
     """Replace a readable executor already in the output folder (the runs trained with it would then be refused by --resume and evaluate); without it, such a folder is refused before training."""
 
 
+class Terminated(Exception):
+    """SIGTERM arrived: the pretraining ends as Ctrl-C ends it, with its sentence."""
+
+
+def _raise_terminated(signal_number: int, frame: object) -> None:
+    raise Terminated
+
+
 def command(argv: list[str] | None = None) -> int:
     """The `cnap-pretrain` command: `main` with the settings of the command line; returns the exit code."""
-    args = tyro.cli(PretrainArgs, args=argv, prog="python -m cnap_jax.pretrain")
+    try:
+        args = tyro.cli(PretrainArgs, args=argv, prog="python -m cnap_jax.pretrain")
+    except ConfigError as error:  # PretrainConfig checks its values as tyro builds it.
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     config = args.config
+    previous_handler = signal.signal(signal.SIGTERM, _raise_terminated)
     with quiet_library_noise():
         try:
             check_writable_folder(config.out_dir)
@@ -103,8 +116,13 @@ def command(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             print(f"interrupted; no executor was saved to {config.out_dir}.", file=sys.stderr)
             return 128 + signal.SIGINT
+        except Terminated:
+            print(f"stopped by SIGTERM; no executor was saved to {config.out_dir}.", file=sys.stderr)
+            return 128 + signal.SIGTERM
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             return report(error, debug=False)
+        finally:
+            signal.signal(signal.SIGTERM, previous_handler)
     return 0
 
 

@@ -2,7 +2,10 @@
 
 import contextlib
 import io
+import os
 import shutil
+import signal
+import time
 
 import jax
 import numpy as np
@@ -116,3 +119,22 @@ def test_an_executor_in_the_output_folder_is_kept_unless_replace_is_given(pretra
     assert command([*tiny, "--seed", "1", "--out", str(out), "--replace"]) == 0
     replaced = load_executor("erdos_renyi", tmp_path)[1]
     assert replaced["params_sha256"] != manifest["params_sha256"] and replaced["config"]["seed"] == 1 and "replace" not in replaced["config"]
+
+
+def test_invalid_settings_are_refused_in_one_sentence(tmp_path, capsys):
+    assert command(["--train-steps", "10", "--out", str(tmp_path / "executor")]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("error: ") and error.count("\n") == 1 and "Traceback" not in error
+    assert not (tmp_path / "executor").exists()
+
+
+def test_sigterm_ends_the_pretraining_in_one_sentence(tmp_path, monkeypatch, capsys):
+    def terminated_while_training(config):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # The handler raises before this ends.
+
+    monkeypatch.setattr("cnap_jax.pretrain.main", terminated_while_training)
+    previous_handler = signal.getsignal(signal.SIGTERM)
+    assert command(["--out", str(tmp_path / "executor")]) == 143
+    assert capsys.readouterr().err == f"stopped by SIGTERM; no executor was saved to {tmp_path / 'executor'}.\n"
+    assert signal.getsignal(signal.SIGTERM) is previous_handler
