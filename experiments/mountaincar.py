@@ -324,6 +324,9 @@ def load_store(results_dir: Path) -> tuple[dict, dict[str, Row]]:
 
 
 def run_measure(args: Measure) -> None:
+    for flag, value in (("--seeds", args.seeds), ("--eval-episodes", args.eval_episodes)):
+        if value < 1:
+            raise SystemExit(f"error: {flag} must be positive; got {value}.")
     try:
         check_writable_folder(args.results_dir, "--results-dir")
     except ConfigError as error:

@@ -106,6 +106,10 @@ def selected_agents(args: Args) -> list[tuple[str, str]]:
     unknown = set(args.envs) - set(envs)
     if unknown:
         raise SystemExit(f"error: --envs {sorted(unknown)} are not in figures {args.figures} ({', '.join(envs)}).")
+    agents = dict.fromkeys(agent for env in envs if not args.envs or env in args.envs for agent in agents_of(env))
+    unknown = set(args.agents) - set(agents)
+    if unknown:
+        raise SystemExit(f"error: --agents {sorted(unknown)} are not among the selected envs' agents ({', '.join(agents)}).")
     return [(env, agent) for env in envs if not args.envs or env in args.envs for agent in agents_of(env)
             if not args.agents or agent in args.agents]
 

@@ -29,6 +29,9 @@ def test_measure_and_report_refuse_in_one_sentence_before_any_work(tmp_path, loa
     blocker.write_text("")
     with pytest.raises(SystemExit, match=f"--results-dir {blocker / 'rows'}: {blocker} is a file, not a folder"):
         script.run_measure(script.Measure(seeds=2, eval_episodes=1, tables=("1",), results_dir=blocker / "rows"))
+    with pytest.raises(SystemExit, match="^error: --seeds must be positive; got 0.$"):
+        script.run_measure(script.Measure(seeds=0, eval_episodes=1, tables=("1",), results_dir=tmp_path / "no_seeds"))
+    assert not (tmp_path / "no_seeds").exists()
     row = script.Row(0.0, 0.0, [0.0], [0.0], [0], 1.0, "cpu")
     store = tmp_path / "one_seed" / "mountaincar_rows.json"
     store.parent.mkdir()

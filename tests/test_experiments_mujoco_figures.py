@@ -36,6 +36,10 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path, load_exper
     assert command[command.index("--lane-samplers") + 1:] == list(FOUR_SAMPLERS)
     no_lanes = dataclasses.replace(args, sampler_lanes=False)
     assert script.selected_runs(no_lanes) == [("humanoid", agent) for agent in ("ppo",) + FOUR_SAMPLERS]
+    with pytest.raises(SystemExit, match=r"--agents \['manual_gausian'\] are not among the selected envs' agents \(ppo, "):
+        script.selected_runs(dataclasses.replace(args, agents=("manual_gausian",)))
+    with pytest.raises(SystemExit, match=r"--agents \['expand_all'\]"):  # Only Swimmer's figure expands all.
+        script.selected_runs(dataclasses.replace(args, agents=("expand_all",)))
 
     curves = script.selected_curves(args)
     assert list(curves) == [("humanoid", agent) for agent in ("ppo",) + FOUR_SAMPLERS]
