@@ -120,6 +120,10 @@ def test_callbacks_come_in_order_and_the_loop_writes_nothing(tmp_path, monkeypat
     printed = capfd.readouterr()
     assert printed.out == "" and printed.err.startswith("compiling the training program (1 update(s) per chunk)..."), "only the compilation's phase"
     assert printed.err.count("\n") == 2
+    events.clear()
+    assert train_in_chunks(trainer, final, layout, checkpoint_every=2, callbacks=recording_callbacks(events)) == (final, 0.0)
+    assert events == [("boundary", 4, False), ("boundary", 4, False)], "a finished run compiles and trains nothing"
+    assert capfd.readouterr().err == ""
 
 
 def test_what_at_boundary_raises_ends_training_there():

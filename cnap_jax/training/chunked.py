@@ -144,8 +144,9 @@ def train_in_chunks(
     chunk = chunk_size(num_updates, checkpoint_every, start)
 
     callbacks.at_boundary(states, 0.0)  # Before a compilation that may take minutes.
-    run_chunk = compile_chunk(trainer, states, layout, chunk)
-    callbacks.on_compiled(start, chunk)
+    if start < num_updates:  # A run resumed after its last update has only its evaluation left: nothing to compile.
+        run_chunk = compile_chunk(trainer, states, layout, chunk)
+        callbacks.on_compiled(start, chunk)
     elapsed = chunk_seconds = 0.0
     for first in range(start, num_updates, chunk):
         callbacks.at_boundary(states, chunk_seconds)
