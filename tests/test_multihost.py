@@ -123,7 +123,7 @@ def test_processes_naming_different_run_folders_are_refused(tmp_path):
 def test_processes_resuming_different_run_folders_are_refused(tmp_path):
     folders = [tmp_path / "a", tmp_path / "b"]
     for folder in folders:
-        folder.mkdir()
+        (folder / "checkpoints").mkdir(parents=True)
     results = train_two_processes(tmp_path, *[["--resume", str(folder), "--devices", "0"] for folder in folders])
     assert [code for code, _ in results] == [2, 2], results
     assert all(f"error: the processes of this run name different run folders ({folders[0]}, {folders[1]}); give every "
