@@ -46,7 +46,7 @@ from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.progress import COMPILATION_CACHE_FOLDER, use_compilation_cache
 from cnap_jax.runs.folder import RunFolder
-from cnap_jax.runs.run_lock import RunLocked
+from cnap_jax.runs.run_lock import LOCK_FILE, RunLocked
 from cnap_jax.runs.trained import abstract_train_state, check_executor_unchanged, trainer_for
 from cnap_jax.runs.training_run import train_run
 from cnap_jax.training.checkpoints import (
@@ -411,7 +411,8 @@ def _check_arguments_here(args: TrainArgs) -> Path:
                               "or add --env to check them against the run's.")
         if not args.resume.is_dir():
             raise CheckpointError(f"--resume {args.resume}: there is no such folder.")
-        check_holds_checkpoints(args.resume)  # Before the lock, whose file would be left in a folder that is no run's.
+        if not (args.resume / LOCK_FILE).exists():  # A folder that no run ever held: refused before its lock file is made.
+            check_holds_checkpoints(args.resume)
         return args.resume.absolute()
     check_writable_folder(args.out)
     return new_run_dir(args)
@@ -457,5 +458,8 @@ def main(argv: list[str] | None = None) -> int:
             print("interrupted; " + (f"continue from the newest checkpoint with: {RESUME_COMMAND} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
             return 128 + signal.SIGINT
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
-            hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {RESUME_COMMAND} {run_dir}"
-            return report(error, args.debug, hint if run_dir is not None and RunFolder(run_dir).has_checkpoint() else "")
+            if run_dir is not None and RunFolder(run_dir).has_checkpoint():
+                hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {RESUME_COMMAND} {run_dir}"
+            else:
+                hint = "Nothing of the run was kept; once that is fixed, run the command again."
+            return report(error, args.debug, hint)

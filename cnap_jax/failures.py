@@ -163,18 +163,22 @@ def close_all(closers: Iterable[Callable[[], None]], failing: BaseException | No
         raise errors[0]
 
 
-COMPILATION_CACHE_WARNING = re.compile(r"Error reading persistent compilation cache entry")
-"""JAX's warning when an entry of the persistent compilation cache cannot be read (it then compiles the program)."""
+COMPILATION_CACHE_WARNING = re.compile(r"Error (reading|writing) persistent compilation cache entry")
+"""JAX's warning when an entry of the persistent compilation cache cannot be read (it then compiles the program) or written."""
 
 
 def _one_line_cache_warnings(previous: Callable) -> Callable:
     """A `warnings.showwarning` that prints JAX's compilation-cache warnings as one line and passes the rest to `previous`."""
 
     def show(message, category, filename, lineno, file=None, line=None):
-        if not COMPILATION_CACHE_WARNING.match(str(message)):
+        matched = COMPILATION_CACHE_WARNING.match(str(message))
+        if not matched:
             return previous(message, category, filename, lineno, file, line)
-        # JAX does not replace a damaged entry, so the warning would come back at every run.
         folder = jax.config.jax_compilation_cache_dir
+        if matched.group(1) == "writing":
+            print(f"warning: {message}; the run goes on, and the next one compiles this program again.", file=sys.stderr)
+            return None
+        # JAX does not replace a damaged entry, so the warning would come back at every run.
         print(f"warning: {message}; the program is compiled instead, at every run until {folder} is deleted.", file=sys.stderr)
 
     return show

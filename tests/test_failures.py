@@ -133,7 +133,7 @@ def test_out_of_memory_in_xla_is_one_sentence_and_leaves_no_folder(tmp_path, cap
     assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 1
     assert problem_lines(capsys.readouterr().err) == [
         "error: the device ran out of memory (58.3 GB requested); lower --num-envs, --unroll-length or --seeds "
-        "(or --minibatches' minibatch size by raising --minibatches)."
+        "(or --minibatches' minibatch size by raising --minibatches). Nothing of the run was kept; once that is fixed, run the command again."
     ]
     assert not (tmp_path / "run").exists(), "a run that never started should not block its name"
     with pytest.raises(jax.errors.JaxRuntimeError):
@@ -145,15 +145,18 @@ def test_unexpected_errors_keep_their_traceback():
     assert describe(OSError(30, "Read-only file system", "/runs/x")) == "/runs/x is on a read-only file system; choose a writable place for it."
 
 
-def test_a_compilation_cache_entry_jax_cannot_read_is_one_line(capsys):
+def test_a_compilation_cache_entry_jax_cannot_read_or_write_is_one_line(capsys):
     jax_message = "Error reading persistent compilation cache entry for 'jit_run_chunk': error: Error -3 while decompressing data"
+    write_message = "Error writing persistent compilation cache entry for 'jit_run_chunk': OSError: [Errno 28] No space left on device"
     with warnings.catch_warnings(record=True) as others, quiet_library_noise():
         warnings.simplefilter("always")
         warnings.warn_explicit(jax_message, UserWarning, "jax/_src/compiler.py", 782)
+        warnings.warn_explicit(write_message, UserWarning, "jax/_src/compiler.py", 833)
         warnings.warn_explicit("another library's warning", UserWarning, "somewhere.py", 1)
     folder = jax.config.jax_compilation_cache_dir
     assert capsys.readouterr().err.splitlines() == [
-        f"warning: {jax_message}; the program is compiled instead, at every run until {folder} is deleted."]
+        f"warning: {jax_message}; the program is compiled instead, at every run until {folder} is deleted.",
+        f"warning: {write_message}; the run goes on, and the next one compiles this program again."]
     assert [str(warning.message) for warning in others] == ["another library's warning"]
 
 
@@ -166,5 +169,6 @@ def test_a_metrics_log_that_cannot_open_closes_the_checkpointer_and_is_one_sente
 
     monkeypatch.setattr(training_run, "RunLogger", unwritable)
     assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 1
-    assert problem_lines(capsys.readouterr().err) == [f"error: no permission to write {tmp_path / 'run' / 'metrics.csv'}; choose a writable place for it."]
+    assert problem_lines(capsys.readouterr().err) == [f"error: no permission to write {tmp_path / 'run' / 'metrics.csv'}; choose a writable place "
+                                                      "for it. Nothing of the run was kept; once that is fixed, run the command again."]
     assert closed == [tmp_path / "run" / "checkpoints"]
