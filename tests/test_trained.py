@@ -58,3 +58,6 @@ def test_load_policy_acts_as_the_training_time_policy(reference_run, seed_index)
 def test_load_policy_rejects_a_seed_the_run_does_not_have(reference_run):
     with pytest.raises(ValueError, match=r"seed_index must lie in \[0, 2\)"):
         load_policy(reference_run.run_dir, seed_index=2)
+    policy = load_policy(reference_run.run_dir)
+    with pytest.raises(ValueError, match=r"^obs must be \[2\] or \[B, 2\] \(mountaincar's observations\); got shape \(16, 3\)\."):
+        policy(np.zeros((16, 3), np.float32), jax.random.PRNGKey(0))

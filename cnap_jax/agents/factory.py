@@ -34,7 +34,7 @@ def make_agent(config: TrainConfig, action_dim: int) -> Agent:
     if SAMPLERS[agent.samplers[0]].expands_every_action and width > agent.expand_all_limit:
         raise ConfigError(
             f"agent.sampler {agent.samplers[0]} would expand N^D = {agent.num_bins}^{action_dim} = {width} actions per "
-            f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose a sampler or raise the limit."
+            f"node, more than agent.expand_all_limit ({agent.expand_all_limit}); choose another sampler (--sampler) or fewer bins (--bins), or raise agent.expand_all_limit in the Python API."
         )
     if agent.tree_precision not in ("default", "F32_F32_F32") and jax.default_backend() == "cpu":
         raise ConfigError(f"agent.tree_precision {agent.tree_precision} needs a GPU: the CPU computes matmuls in float32 only.")

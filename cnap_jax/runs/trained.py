@@ -200,8 +200,12 @@ def load_policy(run_dir: Path | str, seed_index: int = 0, greedy: bool = True) -
     env = run.trainer.env
     config = run.config
 
+    observation_size = obs_stats.mean.shape[-1]
+
     @jax.jit
     def policy_fn(obs: jax.Array, key: jax.Array) -> jax.Array:
+        if obs.ndim not in (1, 2) or obs.shape[-1] != observation_size:
+            raise ValueError(f"obs must be [{observation_size}] or [B, {observation_size}] ({config.env}'s observations); got shape {obs.shape}.")
         batch = obs if obs.ndim == 2 else obs[None]
         actions = act(run.trainer.agent, params, obs_stats, batch, key, env=env, config=config, greedy=greedy)
         return actions if obs.ndim == 2 else actions[0]
