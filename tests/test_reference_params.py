@@ -17,10 +17,11 @@ import jax
 import pytest
 
 SCRIPT = Path(__file__).parent / "scripts" / "reference_params.py"
-# Recorded at 24bbc0f (jax 0.10.2, CPU); unchanged by the ablation options of 6799191.
+# Recorded at 24bbc0f (jax 0.10.2, CPU); unchanged by the ablation options of 6799191. CNAP's anew when its
+# transition pre-training stopped reusing a key (the commit that changed this line).
 RECORDED = {
     "ppo": "f27c7c031787ac6e5778e0e3f525294f185bd441c0517edaf8347bf8ea46f90e",
-    "cnap": "9fb5de7d0c23398a9727ff25e9eea2606019a82351561662e9dce489ba8515d3",
+    "cnap": "7314f689c8bde72bc0f04152693897afc7ab6c2a35c40718a5858518f1aea02b",
 }
 
 

@@ -67,7 +67,9 @@ def pretrain_transition(
     Returns:
       The pre-trained parameters and the observation statistics of the random episodes.
     """
-    collect_key, train_key = jax.random.split(key)
+    # Apart: the epochs' shuffles and the minibatch steps' chain drawn from one key gave the first minibatch's
+    # negatives the second epoch's shuffle key (jax.random.split(k, n)[:2] == split(k, 2)).
+    collect_key, shuffle_key, steps_key = jax.random.split(key, 3)
     obs, bins, next_obs = collect_random_transitions(collect_key, env, agent.num_bins)
     obs_stats = RunningMeanStd.create((obs.shape[-1],)).update(obs)
     if config.normalization.observations:
@@ -95,6 +97,6 @@ def pretrain_transition(
         split = lambda x: x[permutation].reshape((num_minibatches, minibatch_size) + x.shape[1:])  # noqa: E731
         return jax.lax.scan(minibatch_step, carry, (split(obs), split(bins), split(next_obs)))
 
-    epoch_keys = jax.random.split(train_key, config.agent.pretrain_epochs)
-    (params, _, _), _ = jax.lax.scan(epoch, (params, optimizer.init(params), train_key), epoch_keys)
+    epoch_keys = jax.random.split(shuffle_key, config.agent.pretrain_epochs)
+    (params, _, _), _ = jax.lax.scan(epoch, (params, optimizer.init(params), steps_key), epoch_keys)
     return params, obs_stats
