@@ -87,7 +87,6 @@ SAMPLER_HELP = "CNAP neighbour sampler: " + ", ".join(f"{name} ({spec.summary})"
 
 CNAP_ONLY_FIELDS = (
     "executor", "sampler", "lane_samplers", "num_neighbours", "gnn_steps", "transition_coef", "pretrain_episodes", "planning",
-    "tree_precision",
 )
 """AgentConfig fields that only the cnap agent reads."""
 

@@ -1,8 +1,10 @@
-"""`validate(config)`: every value of a `TrainConfig` checked before anything is compiled.
+"""`validate(config)`: the values of a `TrainConfig` checked before anything is compiled.
 
 A bad value stops with a `ConfigError` of one sentence naming the field, instead of a
 traceback from inside jax. The checks read the registries they check against: the samplers'
-(`agents.samplers.SAMPLERS`) and the shipped executors' (`cnap_jax.executors`).
+(`agents.samplers.SAMPLERS`) and the shipped executors' (`cnap_jax.executors`). The two checks
+that need the env's action size or the backend (expand-all's width, a tree precision the CPU
+lacks) are made where the agent is built, `agents.factory.make_agent`.
 """
 
 from __future__ import annotations
@@ -91,9 +93,22 @@ def _cnap_checks(agent: AgentConfig) -> list[Check]:
             math.isfinite(agent.transition_coef) and agent.transition_coef >= 0,
             f"agent.transition_coef must be finite and non-negative; got {agent.transition_coef}.",
         ),
-        (agent.transition_sigma > 0, f"agent.transition_sigma must be positive; got {agent.transition_sigma}."),
-        (agent.gumbel_temperature > 0, f"agent.gumbel_temperature must be positive; got {agent.gumbel_temperature}."),
+        (
+            math.isfinite(agent.transition_hinge) and agent.transition_hinge >= 0,
+            f"agent.transition_hinge must be finite and non-negative; got {agent.transition_hinge}.",
+        ),
+        (
+            math.isfinite(agent.transition_sigma) and agent.transition_sigma > 0,
+            f"agent.transition_sigma must be finite and positive; got {agent.transition_sigma}.",
+        ),
+        (
+            math.isfinite(agent.gumbel_temperature) and agent.gumbel_temperature > 0,
+            f"agent.gumbel_temperature must be finite and positive; got {agent.gumbel_temperature}.",
+        ),
+        (agent.transition_hidden_size >= 1, f"agent.transition_hidden_size must be positive; got {agent.transition_hidden_size}."),
+        (agent.expand_all_limit >= 1, f"agent.expand_all_limit must be positive; got {agent.expand_all_limit}."),
         (agent.pretrain_episodes >= 0, f"agent.pretrain_episodes must be non-negative; got {agent.pretrain_episodes}."),
+        (agent.pretrain_epochs >= 1, f"agent.pretrain_epochs must be positive; got {agent.pretrain_epochs}."),
         (agent.pretrain_minibatch_size >= 1, f"agent.pretrain_minibatch_size must be positive; got {agent.pretrain_minibatch_size}."),
     ]
 

@@ -11,6 +11,11 @@ from cnap_jax.validation import validate
 from tiny_runs import cnap_config
 
 
+def with_agent(**changes):
+    config = preset("mountaincar")
+    return dataclasses.replace(config, agent=dataclasses.replace(config.agent, kind="cnap", **changes))
+
+
 def with_ppo(**changes):
     config = preset("mountaincar")
     return dataclasses.replace(config, ppo=dataclasses.replace(config.ppo, **changes))
@@ -27,6 +32,9 @@ def with_ppo(**changes):
         (lambda: with_ppo(gamma=1.5), "ppo.gamma"),
         (lambda: dataclasses.replace(preset("mountaincar"), env="cartpole"), "env"),
         (lambda: dataclasses.replace(preset("mountaincar"), num_seeds=0), "num_seeds"),
+        *[(lambda change=change: with_agent(**change), "agent." + next(iter(change))) for change in (
+            {"transition_hidden_size": 0}, {"pretrain_epochs": -1}, {"transition_hinge": float("nan")},
+            {"transition_sigma": float("inf")}, {"gumbel_temperature": 0.0}, {"expand_all_limit": -5})],
     ],
 )
 def test_invalid_values_name_the_field(config, field):

@@ -1,8 +1,8 @@
 """The executors shipped pre-trained in `cnap_jax/executors/<name>`: the one list of them.
 
-The config, the agent factory, pretraining, the processor's loader, the training command's
-help and the curves' labels read it. It imports nothing, so that `import cnap_jax.config`
-stays free of jax.
+The validation of configs, the agent factory, pretraining, the processor's loader, the
+training command's help and the curves' labels read it. It imports nothing of the package, so
+that each of them can.
 """
 
 from __future__ import annotations

@@ -11,10 +11,9 @@ inputs (``--input-noise``), the target then being the exact Bellman backup of th
 noisy input: the executor learns the backup around the trajectories too, so that
 its errors do not compound when it is rolled out on its own predictions (without
 noise, rolled-out accuracy fell to 89-95% in our runs, and teacher-forced accuracy
-was no better). It then measures the executor on held-out MDPs, writes an
-orbax checkpoint and a JSON manifest (by default into the package's
-``cnap_jax/executors/<graph>``, which reproduces the shipped executor) and prints
-the wall time.
+was no better). The command then measures the executor on held-out MDPs and writes an
+orbax checkpoint and a JSON manifest, by default into ``./executors/<graph>`` (with the
+shipped executor's options, it reproduces the one in ``cnap_jax/executors/<graph>``).
 
 Evaluation (``evaluate``) compares predicted values with exact value iteration at
 every step ``t = 1 .. T``, both teacher-forced (input the exact ``v_{t-1}``) and

@@ -7,7 +7,7 @@ are separable from the encoders and the decoder.
 Interface for the agent
 -----------------------
 ``processor_params, manifest = load_executor("erdos_renyi")`` (or another of
-``shipped.SHIPPED_EXECUTORS``) loads a shipped, pretrained processor: ``processor_params`` is the variables dict
+``cnap_jax.executors.SHIPPED_EXECUTORS``) loads a shipped, pretrained processor: ``processor_params`` is the variables dict
 ``{"params": ...}`` of ``Processor(hidden=manifest["hidden"])``.
 
 One round of the processor over the children of a fixed-branching planning tree,
@@ -289,7 +289,7 @@ def restore_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
 
     Args:
       name: the executor's directory under ``root``: a name in
-        ``shipped.SHIPPED_EXECUTORS`` for the shipped ones.
+        ``cnap_jax.executors.SHIPPED_EXECUTORS`` for the shipped ones.
       root: the directory holding executors; the package's own if None.
 
     Returns:
@@ -327,7 +327,7 @@ def load_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
     """Loads a pretrained processor for the agent.
 
     Args:
-      name: a name in ``shipped.SHIPPED_EXECUTORS`` (or another executor under ``root``).
+      name: a name in ``cnap_jax.executors.SHIPPED_EXECUTORS`` (or another executor under ``root``).
       root: the directory holding executors; the package's own if None.
 
     Returns:
