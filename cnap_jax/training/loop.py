@@ -4,7 +4,8 @@ Each scan body is a top-level function so that a test can call it alone:
 
 * `rollout_step`: one environment step of all envs, `jax.lax.scan`-ned over the unroll.
 * `minibatch_step`: one gradient step on a minibatch.
-* `train_iteration`: one rollout, GAE, then epochs x minibatches of updates.
+* `ppo_epoch`: the rollout's batch shuffled into minibatches, one `minibatch_step` on each.
+* `train_iteration`: one rollout, GAE, then `ppo_epoch` for each epoch.
 
 `Trainer.train(key)` scans `train_iteration`; `trainer.train_seeds(keys)` trains several
 seeds in one compiled program (`vmap_seeds`), each in its sampler lane when the config
@@ -30,7 +31,7 @@ from cnap_jax.config import ConfigError, TrainConfig, seed_lanes
 from cnap_jax.envs import VectorEnv, make_env
 from cnap_jax.training.losses import compute_gae, ppo_loss
 from cnap_jax.training.normalization import RewardScaler, RunningMeanStd, normalize_observations
-from cnap_jax.training.records import Batch, Metrics, OptimizationState, RolloutStep, TrainState
+from cnap_jax.training.records import Batch, Metrics, OptimizationState, RolloutStep, TrainState, shuffled_minibatches
 from cnap_jax.training.seeds import vmap_seeds
 from cnap_jax.training.transition_warmup import PRETRAINED_MODULES, PretrainedTransition, pretrain_transition
 from cnap_jax.validation import validate
@@ -145,6 +146,23 @@ def minibatch_step(
     return OptimizationState(params=params, opt_state=opt_state, key=key), metrics
 
 
+def ppo_epoch(
+    state: OptimizationState,
+    _: Any,
+    *,
+    batch: Batch,
+    agent: Agent,
+    optimizer: optax.GradientTransformation,
+    config: TrainConfig,
+) -> tuple[OptimizationState, Metrics]:
+    """One epoch: `batch` `[batch_size, ...]` shuffled into minibatches, a `minibatch_step` on each; metrics `[num_minibatches]`."""
+    ppo = config.ppo
+    key, permutation_key = jax.random.split(state.key)
+    minibatches = shuffled_minibatches(permutation_key, batch, ppo.num_minibatches, ppo.minibatch_size)
+    step = functools.partial(minibatch_step, agent=agent, optimizer=optimizer, config=config)
+    return jax.lax.scan(step, state.replace(key=key), minibatches)
+
+
 def bootstrap_values(
     state: TrainState, transitions: RolloutStep, key: jax.Array, *, agent: Agent, env: VectorEnv, config: TrainConfig
 ) -> jax.Array:
@@ -229,17 +247,9 @@ def train_iteration(
     next_values = bootstrap_values(state, transitions, bootstrap_key, agent=agent, env=env, config=config)
     batch = make_batch(transitions, next_values, config)
 
-    def epoch(optimization: OptimizationState, _: Any) -> tuple[OptimizationState, Metrics]:
-        key, permutation_key = jax.random.split(optimization.key)
-        permutation = jax.random.permutation(permutation_key, ppo.batch_size)
-        minibatches = jax.tree.map(
-            lambda x: x[permutation].reshape((ppo.num_minibatches, ppo.minibatch_size) + x.shape[1:]), batch
-        )
-        step = functools.partial(minibatch_step, agent=agent, optimizer=optimizer, config=config)
-        return jax.lax.scan(step, optimization.replace(key=key), minibatches)
-
     key, optimization_key = jax.random.split(state.key)
     optimization = OptimizationState(params=state.params, opt_state=state.opt_state, key=optimization_key)
+    epoch = functools.partial(ppo_epoch, batch=batch, agent=agent, optimizer=optimizer, config=config)
     optimization, loss_metrics = jax.lax.scan(epoch, optimization, None, ppo.num_epochs)
 
     update = state.update + 1
@@ -255,7 +265,7 @@ def train_iteration(
 
 @dataclasses.dataclass(frozen=True)
 class Trainer:
-    """A compiled-once training program for one configuration.
+    """The pure functions of one configuration's training program (jit or vmap them; nothing is compiled here).
 
     `init(key)` builds the train state, `run(state, num_updates)` continues it by
     `num_updates` PPO iterations, and `train(key)` is the whole run. All three are pure

@@ -1,6 +1,8 @@
-"""The records the training loop carries and passes between its scan bodies."""
+"""The records the training loop carries and passes between its scan bodies, and how a batch is cut into minibatches."""
 
 from __future__ import annotations
+
+from typing import Any
 
 import flax.struct
 import jax
@@ -90,3 +92,13 @@ class OptimizationState:
     params: Params
     opt_state: optax.OptState
     key: jax.Array
+
+
+def shuffled_minibatches(key: jax.Array, batch: Any, num_minibatches: int, minibatch_size: int) -> Any:
+    """`batch`'s leaves `[N, ...]` in a random order, cut into `[num_minibatches, minibatch_size, ...]`.
+
+    The rows beyond `num_minibatches * minibatch_size` of the shuffled order are left out.
+    """
+    size = jax.tree.leaves(batch)[0].shape[0]
+    permutation = jax.random.permutation(key, size)[: num_minibatches * minibatch_size]
+    return jax.tree.map(lambda x: x[permutation].reshape((num_minibatches, minibatch_size) + x.shape[1:]), batch)

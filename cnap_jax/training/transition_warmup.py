@@ -19,6 +19,7 @@ from cnap_jax.agents.networks import Params
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import VectorEnv
 from cnap_jax.training.normalization import RunningMeanStd
+from cnap_jax.training.records import shuffled_minibatches
 
 PRETRAINED_MODULES = ("encoder", "transition")
 """The CNAP modules that the random-episode pre-training trains."""
@@ -93,9 +94,8 @@ def pretrain_transition(
         return (optax.apply_updates(params, updates), opt_state, step_key), None
 
     def epoch(carry, epoch_key):
-        permutation = jax.random.permutation(epoch_key, obs.shape[0])[: num_minibatches * minibatch_size]
-        split = lambda x: x[permutation].reshape((num_minibatches, minibatch_size) + x.shape[1:])  # noqa: E731
-        return jax.lax.scan(minibatch_step, carry, (split(obs), split(bins), split(next_obs)))
+        minibatches = shuffled_minibatches(epoch_key, (obs, bins, next_obs), num_minibatches, minibatch_size)
+        return jax.lax.scan(minibatch_step, carry, minibatches)
 
     epoch_keys = jax.random.split(shuffle_key, config.agent.pretrain_epochs)
     (params, _, _), _ = jax.lax.scan(epoch, (params, optimizer.init(params), steps_key), epoch_keys)
