@@ -12,13 +12,13 @@ from cnap_jax import envs
 from cnap_jax.config import AgentConfig, TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.progress import compile_time
-from cnap_jax.runs.episodes import MODES, act, evaluate_seeds, format_summaries
+from cnap_jax.runs.episodes import MODES, act_on_raw_obs, evaluate_seeds, format_summaries
 
 
 def one_seed_and_mode(agent, params, obs_stats, key, *, env, config, greedy):
     """The returns `[E]` of one seed's first episodes in one mode, stepped alone: the reference for `evaluate_seeds`."""
     reset_key, run_key = jax.random.split(key)
-    policy = functools.partial(act, agent, params, obs_stats, env=env, config=config, greedy=greedy)
+    policy = functools.partial(act_on_raw_obs, agent, params, obs_stats, env=env, config=config, greedy=greedy)
 
     def step(carry, step_key):
         env_state, finished, returns = carry

@@ -7,7 +7,7 @@ import pytest
 
 from cnap_jax.agents import distributions
 from cnap_jax.agents.discretization import bins_to_actions
-from cnap_jax.runs.episodes import act
+from cnap_jax.runs.episodes import act_on_raw_obs
 from cnap_jax.runs.trained import load_policy
 from cnap_jax.training.normalization import normalize_observations
 
@@ -50,7 +50,7 @@ def test_load_policy_acts_as_the_training_time_policy(reference_run, seed_index)
 
     sampled = load_policy(reference.run_dir, seed_index=seed_index, greedy=False)
     expected = jax.jit(
-        lambda obs, key: act(trainer.agent, params, obs_stats, obs, key, env=trainer.env, config=config, greedy=False)
+        lambda obs, key: act_on_raw_obs(trainer.agent, params, obs_stats, obs, key, env=trainer.env, config=config, greedy=False)
     )(obs, key)
     np.testing.assert_array_equal(sampled(obs, key), expected)
 

@@ -19,7 +19,7 @@ from cnap_jax.training.normalization import RunningMeanStd, normalize_observatio
 from cnap_jax.training.seeds import vmap_seeds
 
 
-def act(
+def act_on_raw_obs(
     agent: Agent,
     params: Params,
     obs_stats: RunningMeanStd,
@@ -94,7 +94,7 @@ def evaluation_step(
 
     def seed_actions(seed_params, seed_stats, seed_obs, key):
         def mode_actions(mode_greedy, mode_obs):
-            return act(agent, seed_params, seed_stats, mode_obs, key, env=env, config=config, greedy=mode_greedy)
+            return act_on_raw_obs(agent, seed_params, seed_stats, mode_obs, key, env=env, config=config, greedy=mode_greedy)
 
         return vmap_seeds(mode_actions)(greedy, seed_obs)
 
@@ -212,7 +212,7 @@ def record_episode(
       episode's undiscounted return.
     """
     reset_key, run_key = jax.random.split(key)
-    policy = functools.partial(act, agent, params, obs_stats, env=env, config=config, greedy=greedy)
+    policy = functools.partial(act_on_raw_obs, agent, params, obs_stats, env=env, config=config, greedy=greedy)
 
     def step(env_state, step_key):
         next_state = env.step(env_state, policy(env_state.obs, step_key))

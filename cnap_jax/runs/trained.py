@@ -24,7 +24,7 @@ from cnap_jax.agents.factory import executor_checksum, executor_folder
 from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.failures import first_line
-from cnap_jax.runs.episodes import act, record_episode
+from cnap_jax.runs.episodes import act_on_raw_obs, record_episode
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.training.checkpoints import CheckpointError, restore_latest
 from cnap_jax.training.loop import Trainer, make_train
@@ -207,7 +207,7 @@ def load_policy(run_dir: Path | str, seed_index: int = 0, greedy: bool = True) -
         if obs.ndim not in (1, 2) or obs.shape[-1] != observation_size:
             raise ValueError(f"obs must be [{observation_size}] or [B, {observation_size}] ({config.env}'s observations); got shape {obs.shape}.")
         batch = obs if obs.ndim == 2 else obs[None]
-        actions = act(run.trainer.agent, params, obs_stats, batch, key, env=env, config=config, greedy=greedy)
+        actions = act_on_raw_obs(run.trainer.agent, params, obs_stats, batch, key, env=env, config=config, greedy=greedy)
         return actions if obs.ndim == 2 else actions[0]
 
     return policy_fn
