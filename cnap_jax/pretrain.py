@@ -24,7 +24,7 @@ import tyro
 
 from cnap_jax.config import ConfigError
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
-from cnap_jax.gnn_executor.imitation import PretrainConfig, evaluate, held_out_graphs, summarize, train
+from cnap_jax.gnn_executor.imitation import HELD_OUT_KEY, PretrainConfig, evaluate, held_out_graphs, summarize, train
 from cnap_jax.gnn_executor.processor import ExecutorLoadError, restore_executor, save_executor
 
 
@@ -47,7 +47,7 @@ def main(config: PretrainConfig) -> dict:
         },
         "held_out": {
             "graphs": f"{config.eval_graphs} x {config.states} states x {config.actions} actions",
-            "key": f"fold_in(key({config.seed}), 1)",
+            "key": HELD_OUT_KEY.format(seed=config.seed),
             "metrics": metrics,
         },
         "train_losses": [float(f"{loss:.4g}") for loss in losses],

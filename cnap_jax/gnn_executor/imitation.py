@@ -246,7 +246,7 @@ def train(config: PretrainConfig, show_progress: bool = True) -> tuple[Any, list
       (executor_params, losses): the trained variables and the mean training loss
       of every jitted call of ``updates_per_call`` updates.
     """
-    init_key, data_key = jax.random.split(jax.random.key(config.seed))
+    init_key, data_key, _ = pretraining_keys(config.seed)
     params = init_executor(init_key, config.hidden)
     schedule = optax.cosine_decay_schedule(config.learning_rate, config.train_steps)
     optimizer = optax.adam(schedule)
@@ -341,10 +341,24 @@ def summarize(metrics: dict) -> dict:
     }
 
 
+def pretraining_keys(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The keys of the executor's initialization, of its training data and of its held-out MDPs: `split(key(seed), 3)`.
+
+    Three apart: the held-out MDPs once had `fold_in(key(seed), 1)`, which is the training data's
+    key (`fold_in(k, i) == split(k, n)[i]`).
+    """
+    init_key, data_key, held_out_key = jax.random.split(jax.random.key(seed), 3)
+    return init_key, data_key, held_out_key
+
+
+HELD_OUT_KEY = "split(key({seed}), 3)[2]"
+"""How the manifest names the held-out MDPs' key."""
+
+
 def held_out_graphs(config: PretrainConfig) -> MDPGraph:
-    """The manifest's held-out MDPs: training type and size, a key apart from training."""
+    """The manifest's held-out MDPs: training type and size, a key apart from training's."""
     return sample_graphs(
-        jax.random.fold_in(jax.random.key(config.seed), 1),
+        pretraining_keys(config.seed)[2],
         config.graph,
         config.eval_graphs,
         config.states,
