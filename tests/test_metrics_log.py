@@ -85,7 +85,7 @@ def test_wandb_is_optional(tmp_path, monkeypatch):
 def test_cnap_metrics_reach_tensorboard_and_csv(tmp_path, monkeypatch):
     # An untrained executor stands in for the shipped one: the metrics, not the planning, are tested.
     untrained = (processor_params_of(init_executor(jax.random.PRNGKey(0), 8)), {"hidden": 8})
-    monkeypatch.setattr(factory, "load_executor", lambda name: untrained)
+    monkeypatch.setattr(factory, "load_executor", lambda name, root=None: untrained)
     config = TrainConfig(
         env="mountaincar",
         episode_length=6,
