@@ -14,6 +14,7 @@ import platform
 import shlex
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Annotated
@@ -102,7 +103,8 @@ def command(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     config = args.config
-    previous_handler = signal.signal(signal.SIGTERM, _raise_terminated)
+    in_main_thread = threading.current_thread() is threading.main_thread()  # Only it may set signal handlers.
+    previous_handler = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     with quiet_library_noise():
         try:
             check_writable_folder(config.out_dir)
@@ -122,7 +124,8 @@ def command(argv: list[str] | None = None) -> int:
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             return report(error, debug=False)
         finally:
-            signal.signal(signal.SIGTERM, previous_handler)
+            if in_main_thread:
+                signal.signal(signal.SIGTERM, previous_handler)
     return 0
 
 
