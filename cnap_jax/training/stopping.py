@@ -3,9 +3,9 @@
 Schedulers send SIGTERM some time before they kill a job, and Ctrl-C sends SIGINT. Either
 one, or a time limit about to run out, asks training to stop; the training loop checks
 between jitted chunks, saves a checkpoint and raises `TrainingStopped`, whose message names
-the checkpoint and the command that continues the run. A second SIGINT interrupts at once
-(`KeyboardInterrupt`), for a user who will not wait for the chunk in flight (a compilation
-in flight finishes first: Python handles signals between XLA's calls). A multi-host run
+the checkpoint and the command that continues the run. A second SIGINT interrupts without
+saving (`KeyboardInterrupt`), but only once the chunk or compilation in flight returns: Python
+runs its signal handlers between XLA's calls, not inside them. A multi-host run
 stops where any of its processes asks (`agreed_reason`); a second SIGINT there interrupts only
 the process that receives it, and every process then waits until jax's coordination service
 times out.
@@ -61,7 +61,7 @@ class StopRequests:
         self.signal_number = signal_number
         print(
             f"{signal.Signals(signal_number).name} received: stopping after the chunk or compilation in flight "
-            "(Ctrl-C again stops at once, without saving it).", file=sys.stderr,
+            "(Ctrl-C again stops as soon as the computation in flight returns, without saving it).", file=sys.stderr,
         )
 
     def reason(self, next_chunk_seconds: float = 0.0) -> tuple[str, int] | None:
