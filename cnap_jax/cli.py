@@ -315,7 +315,8 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
     """Prepares, trains and evaluates the run in `run_dir`, whose lock this process holds; returns the exit code.
 
     A new run that fails before it has checkpointed any training (an out-of-memory compilation,
-    say) is removed, so that its name can be used again with other settings.
+    say) is removed, so that its name can be used again with other settings. A second Ctrl-C is
+    no failure of the settings: it keeps checkpoint 0, which holds CNAP's transition pre-training.
     """
     if args.compilation_cache:
         use_compilation_cache(run_dir.parent / COMPILATION_CACHE_FOLDER)
@@ -353,9 +354,10 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
                   "takes part of it); give a longer --time-limit.", file=sys.stderr)
             return 2
         return stopped.exit_code
-    except BaseException:
+    except BaseException as error:
         folder = RunFolder(run_dir)
-        if is_writer() and resume is None and not folder.has_checkpoint(after=0):
+        kept_after = -1 if isinstance(error, KeyboardInterrupt) else 0
+        if is_writer() and resume is None and not folder.has_checkpoint(after=kept_after):
             folder.remove()
         raise
     return 0

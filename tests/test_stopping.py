@@ -9,7 +9,9 @@ import time
 import pytest
 
 from cnap_jax.cli import main
+from cnap_jax.runs import training_run
 from cnap_jax.runs.folder import RunFolder
+from cnap_jax.training import chunked
 from cnap_jax.training.stopping import TIME_LIMIT_EXIT_CODE
 from tiny_runs import NUM_UPDATES, TINY_ARGS, assert_trees_equal, final_state, saved_steps
 
@@ -80,3 +82,27 @@ def test_a_time_limit_stops_with_a_checkpoint_and_the_resumed_run_equals_an_unin
     assert main(["--resume", str(run_dir)]) == 0
     assert_trees_equal(final_state(reference), final_state(run_dir))
     assert (run_dir / "metrics.csv").read_bytes() == (reference / "metrics.csv").read_bytes()
+
+
+@pytest.mark.parametrize("interrupted", ["make_layout", "compile_chunk"], ids=["before-update-0", "after-update-0"])
+def test_a_second_ctrl_c_keeps_the_checkpoint_of_update_0_and_nothing_before_it(tmp_path, reference_run, capsys, monkeypatch, interrupted):
+    # What a second SIGINT raises once the call in flight returns: here, before the initialization or
+    # when the training program's compilation ends, after CNAP's pre-training would have been saved as update 0.
+    def second_ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training_run if interrupted == "make_layout" else chunked, interrupted, second_ctrl_c)
+    run_dir = tmp_path / "run"
+    capsys.readouterr()
+    assert main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 128 + signal.SIGINT
+    last_line = capsys.readouterr().err.splitlines()[-1]
+    if interrupted == "make_layout":
+        assert last_line == "interrupted; nothing was kept."
+        assert not run_dir.exists(), "a run that saved nothing should not block its name"
+        return
+    assert last_line == f"interrupted; continue from the newest checkpoint with: python -m cnap_jax.train --resume {run_dir}"
+    assert saved_steps(run_dir) == [0]
+    monkeypatch.undo()
+    assert main(["--resume", str(run_dir)]) == 0
+    assert_trees_equal(final_state(reference_run.run_dir), final_state(run_dir))
+    assert (run_dir / "metrics.csv").read_bytes() == (reference_run.run_dir / "metrics.csv").read_bytes()
