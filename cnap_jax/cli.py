@@ -61,6 +61,7 @@ from cnap_jax.training.checkpoints import (
 from cnap_jax.training.chunked import NonFiniteError, chunk_size
 from cnap_jax.training.loop import Trainer
 from cnap_jax.training.memory_estimate import check_fits
+from cnap_jax.training.metrics_log import MetricsLogDamaged
 from cnap_jax.training.parallel import (
     OtherProcessFailed,
     check_divisible,
@@ -451,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
                     if is_writer():  # The processes of a multi-host run share the folder: the first holds it for all.
                         held.enter_context(RunFolder(run_dir).lock())
                 return _train_locked(args, run_dir)
-        except (ConfigError, CheckpointError, RunLocked, ExecutorLoadError, OtherProcessFailed) as error:
+        except (ConfigError, CheckpointError, MetricsLogDamaged, RunLocked, ExecutorLoadError, OtherProcessFailed) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:

@@ -4,6 +4,7 @@ import contextlib
 import errno
 import importlib.util
 import os
+import shutil
 import subprocess
 import warnings
 
@@ -14,7 +15,7 @@ from cnap_jax import cli
 from cnap_jax.failures import describe, quiet_library_noise
 from cnap_jax.runs import training_run
 from cnap_jax.training import chunked
-from tiny_runs import TINY_ARGS, final_state, problem_lines, saved_steps
+from tiny_runs import NUM_UPDATES, TINY_ARGS, final_state, problem_lines, saved_steps
 
 OUT_OF_MEMORY = "RESOURCE_EXHAUSTED: Out of memory while trying to allocate 58341601712 bytes."
 
@@ -172,3 +173,20 @@ def test_a_metrics_log_that_cannot_open_closes_the_checkpointer_and_is_one_sente
     assert problem_lines(capsys.readouterr().err) == [f"error: no permission to write {tmp_path / 'run' / 'metrics.csv'}; choose a writable place "
                                                       "for it. Nothing of the run was kept; once that is fixed, run the command again."]
     assert closed == [tmp_path / "run" / "checkpoints"]
+
+
+def test_a_damaged_metrics_log_is_one_sentence_on_resume_and_the_checkpoints_stay(tmp_path, reference_run, capsys):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run.run_dir, run_dir)
+    (run_dir / "eval.json").unlink()  # Resumable: it stopped after its last checkpoint, before its evaluation.
+    metrics = run_dir / "metrics.csv"
+    metrics.write_text(metrics.read_text().replace("seed,update", "sed,update", 1))
+    capsys.readouterr()
+    assert cli.main(["--resume", str(run_dir)]) == 2
+    assert problem_lines(capsys.readouterr().err) == [
+        f"error: {metrics} is damaged (its first line is not a header that begins with seed,update); move it aside and resume "
+        f"again, which logs the updates after {NUM_UPDATES} to a new one."]
+    assert saved_steps(run_dir)[-1] == NUM_UPDATES
+    metrics.rename(run_dir / "metrics.damaged.csv")
+    assert cli.main(["--resume", str(run_dir)]) == 0
+    assert (run_dir / "eval.json").exists()

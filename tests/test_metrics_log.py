@@ -17,7 +17,7 @@ from cnap_jax.gnn_executor.processor import init_executor, processor_params_of
 from cnap_jax.runs.training_run import train_run
 from cnap_jax.training import loop
 from cnap_jax.training.checkpoints import CheckpointSettings
-from cnap_jax.training.metrics_log import RunLogger, read_metrics
+from cnap_jax.training.metrics_log import MetricsLogDamaged, RunLogger, read_metrics
 from tiny_runs import NUM_UPDATES
 
 
@@ -66,6 +66,32 @@ def test_resumed_logger_drops_what_came_after_the_checkpoint(tmp_path):
     np.testing.assert_array_equal(metrics["update"], [1, 2, 3, 4])
     np.testing.assert_array_equal(metrics["loss/total"], [[1.0, 1.0, 4.0, 4.0]])
     assert not (tmp_path / "wandb").exists()
+
+
+@pytest.mark.parametrize(
+    "damage, what",
+    [
+        (lambda text: text.replace("seed,update", "seed,updat", 1), "its first line is not a header that begins with seed,update"),
+        (lambda text: text.replace("\n0,2,", "\n0,x,", 1), "line 3 has no update number"),
+        (lambda text: text.replace("loss/total", "loss/totl", 1), "its header's columns are not this run's metrics"),
+    ],
+    ids=["header", "row", "columns"],
+)
+def test_a_damaged_log_is_refused_on_resume_and_left_as_it_was(tmp_path, damage, what):
+    config = preset("mountaincar")
+    chunk = {"loss/total": np.ones((1, 2)), "train/env_steps": np.ones((1, 2))}
+    logger = RunLogger(tmp_path, config)
+    logger.log_updates(chunk, first_update=1)
+    logger.log_updates(chunk, first_update=3)
+    logger.close()
+    path = tmp_path / "metrics.csv"
+    path.write_text(damage(path.read_text()))
+    damaged = path.read_text()
+    with pytest.raises(MetricsLogDamaged) as error:
+        RunLogger(tmp_path, config, resumed_from=2).log_updates(chunk, first_update=3)
+    assert str(error.value) == f"{path} is damaged ({what}); move it aside and resume again, which logs the updates after 2 to a new one."
+    if what.startswith(("its first", "line")):
+        assert path.read_text() == damaged, "refused before it was changed"
 
 
 def test_wandb_is_optional(tmp_path, monkeypatch):

@@ -165,6 +165,9 @@ def _evaluate(trainer: Trainer, params: Params, obs_stats: RunningMeanStd) -> di
 def _plot_learning_curve(folder: RunFolder, config: TrainConfig) -> None:
     """Draws the run's learning curve from its metrics, one curve per sampler lane, to learning_curve.png."""
     metrics = folder.read_metrics()
+    if "train/episode_return" not in metrics:  # A log moved aside at the run's last update has no rows.
+        print(f"note: {folder.metrics_path} holds no updates; no learning curve is drawn.")
+        return
     curves = curves_by_sampler(
         paper_label(config.agent.kind, config.agent.executor),
         metrics["train/env_steps"][0],

@@ -34,16 +34,41 @@ def _complete_lines(path: Path) -> list[str]:
     return [line for line in lines if line.endswith("\n")]
 
 
-def _truncate_metrics(path: Path, last_update: int) -> None:
-    """Keeps the header and the rows of updates up to `last_update`; replaces the file atomically."""
+class MetricsLogDamaged(RuntimeError):
+    """A resumed run's `metrics.csv` that does not read as its log; the message names the file and what to do."""
+
+
+def _damaged(path: Path, what: str, last_update: int) -> MetricsLogDamaged:
+    return MetricsLogDamaged(
+        f"{path} is damaged ({what}); move it aside and resume again, which logs the updates after {last_update} to a new one."
+    )
+
+
+def _truncate_metrics(path: Path, last_update: int) -> list[str] | None:
+    """Keeps the header and the rows of updates up to `last_update`; replaces the file atomically.
+
+    Returns:
+      The header's columns; None if the file held no complete line (it is removed).
+
+    Raises:
+      MetricsLogDamaged: the header does not begin with `seed,update`, or a row's update is not a number.
+    """
     lines = _complete_lines(path)
     if not lines:
         path.unlink()
-        return
+        return None
     header = next(csv.reader([lines[0]]))
-    update_column = header.index("update")
-    kept = [lines[0]] + [line for line in lines[1:] if int(next(csv.reader([line]))[update_column]) <= last_update]
+    if header[:2] != ["seed", "update"]:
+        raise _damaged(path, "its first line is not a header that begins with seed,update", last_update)
+    kept = [lines[0]]
+    for number, line in enumerate(lines[1:], start=2):
+        row = next(csv.reader([line]), [])
+        if len(row) < 2 or not row[1].isdigit():
+            raise _damaged(path, f"line {number} has no update number", last_update)
+        if int(row[1]) <= last_update:
+            kept.append(line)
     write_atomically(path, "".join(kept))
+    return header
 
 
 def read_metrics(run_dir: Path) -> dict[str, np.ndarray]:
@@ -78,14 +103,20 @@ class RunLogger:
         logged after it is dropped. None for a new run.
       wandb_project: log to this Weights & Biases project too (needs `pip install wandb`);
         None: off.
+
+    Raises:
+      MetricsLogDamaged: a resumed run's metrics.csv does not read as its log (when opened, or
+        at the first updates logged if its columns are not theirs).
     """
 
     def __init__(self, run_dir: Path, config: TrainConfig, resumed_from: int | None = None, wandb_project: str | None = None):
         self.run_dir = Path(run_dir)
         self.batch_size = config.ppo.batch_size
         self._csv_path = self.run_dir / METRICS_FILE
+        self._resumed_from = resumed_from
+        self._header = None
         if resumed_from is not None and self._csv_path.exists():
-            _truncate_metrics(self._csv_path, resumed_from)
+            self._header = _truncate_metrics(self._csv_path, resumed_from)
         self._csv_file = self._csv_path.open("a", newline="")
         self._names: list[str] | None = None
         # TensorBoard hides the events of earlier files from purge_step on.
@@ -109,9 +140,12 @@ class RunLogger:
         rows = io.StringIO()
         csv_rows = csv.writer(rows, lineterminator="\n")
         if self._names is None:
-            self._names = names
+            columns = ["seed", "update"] + names
             if self._csv_file.tell() == 0:
-                csv_rows.writerow(["seed", "update"] + names)
+                csv_rows.writerow(columns)
+            elif self._header != columns:  # Rows under another header would be read as other metrics.
+                raise _damaged(self._csv_path, "its header's columns are not this run's metrics", self._resumed_from)
+            self._names = names
         num_seeds, num_updates = metrics[names[0]].shape
         for offset in range(num_updates):
             update = first_update + offset
