@@ -109,9 +109,8 @@ def _initial_states(
     """The train states of all seeds `[S, ...]` to train from, laid out by `layout`: `resume`'s, or new ones, checkpointed as update 0."""
     if resume is not None:
         return jax.device_put(resume.state, layout.states)
-    init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
     with phase("compiling and running the initialization"):
-        states = jax.block_until_ready(init(keys))
+        states = jax.block_until_ready(layout.jit_init(trainer)(keys))
     checkpointer.save(states)  # Update 0: CNAP's pre-trained transition model is kept too.
     return states
 

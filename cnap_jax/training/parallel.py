@@ -167,6 +167,10 @@ class Layout:
     per_seed: NamedSharding
     """Sharding of arrays with only a leading seed axis `[S, ...]`: keys, metrics."""
 
+    def jit_init(self, trainer: Trainer) -> Callable[[jax.Array], TrainState]:
+        """`trainer.init_seeds` jitted to take seed keys `[S]` and return train states `[S, ...]` laid out this way."""
+        return jax.jit(trainer.init_seeds, in_shardings=self.per_seed, out_shardings=self.states)
+
 
 def make_layout(trainer: Trainer, keys: jax.Array, mesh: Mesh, mode: str) -> Layout:
     """The layout of the training program that starts from the seed keys `keys [S]`."""
@@ -184,11 +188,10 @@ def parallel_functions(
     Metrics come back replicated in `data` mode and split by seed in `seeds` mode.
     """
     layout = make_layout(trainer, keys, mesh, mode)
-    parallel_init = jax.jit(trainer.init_seeds, in_shardings=layout.per_seed, out_shardings=layout.states)
     parallel_run = jax.jit(
         vmap_seeds(lambda s: trainer.run(s, num_updates)),
         in_shardings=(layout.states,),
         out_shardings=(layout.states, layout.per_seed),
         donate_argnums=0,
     )
-    return parallel_init, parallel_run
+    return layout.jit_init(trainer), parallel_run
