@@ -39,6 +39,7 @@ class MetricsLogDamaged(RuntimeError):
 
 
 def _damaged(path: Path, what: str, last_update: int) -> MetricsLogDamaged:
+    """The error for the log `path` of a run resumed from `last_update`, damaged as `what` says."""
     return MetricsLogDamaged(
         f"{path} is damaged ({what}); move it aside and resume again, which logs the updates after {last_update} to a new one."
     )
