@@ -14,15 +14,17 @@ from cnap_jax.runs import rendering
 rendering.select_gl_backend()
 
 import dataclasses  # noqa: E402
+import signal  # noqa: E402
 import sys  # noqa: E402
 import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import NoReturn  # noqa: E402
 
 import tyro  # noqa: E402
 
 from cnap_jax.config import ConfigError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
-from cnap_jax.failures import check_writable_file, quiet_library_noise, report  # noqa: E402
+from cnap_jax.failures import check_writable_file, exit_process, quiet_library_noise, report  # noqa: E402
 from cnap_jax.gnn_executor.processor import ExecutorLoadError  # noqa: E402
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402
 from cnap_jax.runs.trained import TrainedRun, eval_keys, load_run, record_seed_episode  # noqa: E402
@@ -115,10 +117,18 @@ def main(argv: list[str] | None = None) -> int:
         except rendering.RenderingUnavailable as error:
             print(f"error: {error}", file=sys.stderr)
             return 3
+        except KeyboardInterrupt:
+            print("interrupted; the evaluation writes nothing but what it prints, and the run folder is as it was.", file=sys.stderr)
+            return 128 + signal.SIGINT
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             return report(error, args.debug)
     return 0
 
 
+def run() -> NoReturn:
+    """The `cnap-evaluate` command: `main` on the command line's arguments, then the process ends with its exit code."""
+    exit_process(main())
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run()

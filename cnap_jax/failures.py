@@ -2,7 +2,8 @@
 
 `describe(error)` turns the failures a user can meet and fix (a full disk, a path that
 cannot be written, the device's memory, a run folder in use) into one sentence that says
-what happened, where, and what to do. `quiet_library_noise()` silences what orbax,
+what happened, where, and what to do. `exit_process(code)` ends a command after a signal
+without the interpreter's finalization, which crashes while jax still compiles. `quiet_library_noise()` silences what orbax,
 tensorstore and asyncio print around such a failure: the tracebacks of their background
 threads and of the event loops they close, which bury the one useful line. It also puts JAX's
 warning about a compilation-cache entry it cannot read on one line.
@@ -15,12 +16,14 @@ import errno
 import logging
 import os
 import re
+import signal
 import sys
 import tempfile
 import threading
 import warnings
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+from typing import NoReturn
 
 import jax
 
@@ -130,6 +133,25 @@ def describe(error: BaseException) -> str | None:
     if _is_disk_full(error):
         return f"the disk is full: {first_line(error)}"
     return None
+
+
+SIGNAL_EXIT_CODES = (128 + signal.SIGINT, 128 + signal.SIGTERM)
+"""The exit codes of a command stopped by Ctrl-C or SIGTERM."""
+
+
+def exit_process(code: int) -> NoReturn:
+    """Ends the process with a command's exit code `code`; after a signal, without finalizing the interpreter.
+
+    JAX compiles in a thread of its own, and the main thread's wait for it takes signals: a
+    Ctrl-C or SIGTERM there leaves the compilation running, and finalizing the interpreter under
+    it crashes (SIGSEGV, exit 139 instead of 130 or 143). The commands have closed their files
+    by then, so there is nothing left for the finalization to do.
+    """
+    if code in SIGNAL_EXIT_CODES:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
 
 
 def report(error: BaseException, debug: bool, hint: str = "") -> int:

@@ -17,14 +17,14 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import flax
 import jax
 import tyro
 
 from cnap_jax.config import ConfigError
-from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
+from cnap_jax.failures import check_writable_folder, exit_process, quiet_library_noise, report
 from cnap_jax.gnn_executor.imitation import HELD_OUT_KEY, PretrainConfig, evaluate, held_out_graphs, summarize, train
 from cnap_jax.gnn_executor.processor import ExecutorLoadError, restore_executor, save_executor
 
@@ -129,5 +129,10 @@ def command(argv: list[str] | None = None) -> int:
     return 0
 
 
+def run() -> NoReturn:
+    """The `cnap-pretrain` command: `command` on the command line's arguments, then the process ends with its exit code."""
+    exit_process(command())
+
+
 if __name__ == "__main__":
-    raise SystemExit(command())
+    run()

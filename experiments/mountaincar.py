@@ -21,6 +21,8 @@ import csv
 import dataclasses
 import io
 import json
+import signal
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -32,7 +34,7 @@ import tyro
 
 from cnap_jax.config import ConfigError, TrainConfig, preset
 from cnap_jax.envs import make_env
-from cnap_jax.failures import check_writable_folder, write_atomically
+from cnap_jax.failures import check_writable_folder, exit_process, write_atomically
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.progress import PhaseSeconds, use_compilation_cache
 from cnap_jax.runs.episodes import evaluate_seeds
@@ -477,7 +479,12 @@ def write_report(args: Report) -> None:
 
 def main(command: Measure | Report) -> None:
     if isinstance(command, Measure):
-        run_measure(command)
+        try:
+            run_measure(command)
+        except KeyboardInterrupt:
+            print(f"interrupted; the rows measured before are in {command.results_dir / 'mountaincar_rows.json'}, "
+                  "and the same command measures the others.", file=sys.stderr)
+            exit_process(128 + signal.SIGINT)
     else:
         write_report(command)
 

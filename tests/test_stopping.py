@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -106,3 +107,12 @@ def test_a_second_ctrl_c_keeps_the_checkpoint_of_update_0_and_nothing_before_it(
     assert main(["--resume", str(run_dir)]) == 0
     assert_trees_equal(final_state(reference_run.run_dir), final_state(run_dir))
     assert (run_dir / "metrics.csv").read_bytes() == (reference_run.run_dir / "metrics.csv").read_bytes()
+
+
+def test_a_signal_during_a_compilation_ends_the_process_with_its_exit_code_not_a_crash():
+    # The main thread's wait for XLA's compiling thread takes signals; finalizing the interpreter
+    # under that thread crashed with SIGSEGV (exit 139) before `exit_process`.
+    script = Path(__file__).parent / "scripts" / "interrupted_compilation.py"
+    completed = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 128 + signal.SIGINT, completed.stdout + completed.stderr[-2000:]
+    assert completed.stdout.startswith("interrupted ")

@@ -4,8 +4,10 @@ Schedulers send SIGTERM some time before they kill a job, and Ctrl-C sends SIGIN
 one, or a time limit about to run out, asks training to stop; the training loop checks
 between jitted chunks, saves a checkpoint and raises `TrainingStopped`, whose message names
 the checkpoint and the command that continues the run. A second SIGINT interrupts without
-saving (`KeyboardInterrupt`), but only once the chunk or compilation in flight returns: Python
-runs its signal handlers between XLA's calls, not inside them. A multi-host run
+saving (`KeyboardInterrupt`): at once during a compilation, whose wait takes signals, but
+during training only once the chunk in flight returns, since Python runs its signal handlers
+between XLA's calls and a chunk is one (the command then ends through
+`cnap_jax.failures.exit_process`, as the compilation may still run). A multi-host run
 stops where any of its processes asks (`agreed_reason`); a second SIGINT there interrupts only
 the process that receives it, and every process then waits until jax's coordination service
 times out.
