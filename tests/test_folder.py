@@ -36,6 +36,19 @@ def test_config_and_processes_read_back_as_written(tmp_path):
     assert last == {**processes[1], "seconds": {"compile": 3.0, "initialize": 0.0, "train": 12.3}, "cache_hits": 1}
 
 
+def test_a_half_written_process_line_is_passed_over_and_a_damaged_one_named(tmp_path):
+    folder = RunFolder(tmp_path)
+    folder.record_process(0)
+    with folder.processes_path.open("a") as processes:
+        processes.write('{"resumed_at_upd')  # A process killed while appending its line, as runs before this check did.
+    assert [process["resumed_at_update"] for process in folder.read_processes()] == [0]
+    folder.record_process(4)
+    assert [process["resumed_at_update"] for process in folder.read_processes()] == [0, 4], "the next process's line is whole"
+    folder.processes_path.write_text(folder.processes_path.read_text().replace('{"resumed_at_update": 4', '{"resumed_at_update: 4', 1))
+    with pytest.raises(CheckpointError, match=r"processes.jsonl line 2 is not JSON \(.*\); mend or delete that line"):
+        folder.read_processes()
+
+
 @pytest.mark.parametrize("lanes", [{}, {"uniform": np.array([0, 1]), "reuse_policy": np.array([2, 3])}], ids=["one-run", "lanes"])
 def test_eval_json_summarizes_every_mode_and_lane(tmp_path, lanes):
     folder = RunFolder(tmp_path)

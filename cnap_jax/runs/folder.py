@@ -27,7 +27,7 @@ from cnap_jax.progress import PhaseSeconds
 from cnap_jax.runs.episodes import summarize
 from cnap_jax.runs.provenance import machine
 from cnap_jax.runs.run_lock import LOCK_FILE, hold_run_folder
-from cnap_jax.training.checkpoints import CHECKPOINT_DIR, config_from_json, config_to_json, has_checkpoint
+from cnap_jax.training.checkpoints import CHECKPOINT_DIR, CheckpointError, config_from_json, config_to_json, has_checkpoint
 from cnap_jax.training.metrics_log import METRICS_FILE, read_metrics
 
 
@@ -128,12 +128,11 @@ class RunFolder:
     def record_process(self, resumed_at_update: int, executor_sha256: str | None = None) -> None:
         """Appends this process's line to processes.jsonl: the update it starts from (0: a new run), its machine, the time
         and, for CNAP, the checksum of the frozen executor it trains with (`executor_checksum`)."""
-        with self.processes_path.open("a") as processes:
-            processes.write(json.dumps({
-                "resumed_at_update": resumed_at_update, **machine(),
-                "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                **({"executor_sha256": executor_sha256} if executor_sha256 is not None else {}),
-            }) + "\n")
+        self._write_processes([*self.read_processes(), {
+            "resumed_at_update": resumed_at_update, **machine(),
+            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            **({"executor_sha256": executor_sha256} if executor_sha256 is not None else {}),
+        }])
 
     def trained_executor_sha256(self) -> str | None:
         """The checksum of the executor the run trained with, as its first process recorded it; None for other agents and older runs."""
@@ -144,13 +143,36 @@ class RunFolder:
         processes = self.read_processes()
         seconds = {"compile": phases.compile_seconds, **phases.running}
         processes[-1] = {**processes[-1], "seconds": {name: round(value, 1) for name, value in seconds.items()}, "cache_hits": phases.cache_hits}
+        self._write_processes(processes)
+
+    def _write_processes(self, processes: list[dict[str, Any]]) -> None:
+        """Replaces processes.jsonl at once, so that a kill leaves it whole (appending could leave half a line)."""
         write_atomically(self.processes_path, "".join(json.dumps(process) + "\n" for process in processes))
 
     def read_processes(self) -> list[dict[str, Any]]:
-        """The lines of processes.jsonl, oldest first; [] for a run folder from before that file."""
+        """The lines of processes.jsonl, oldest first; [] for a run folder from before that file.
+
+        A last line without its newline (left by a process killed while appending it, before
+        the file was replaced whole) is passed over.
+
+        Raises:
+          CheckpointError: a complete line is not JSON; the message names the file and the line.
+        """
         if not self.processes_path.exists():
             return []
-        return [json.loads(line) for line in self.processes_path.read_text().splitlines()]
+        lines = self.processes_path.read_text().splitlines(keepends=True)
+        processes = []
+        for number, line in enumerate(lines, start=1):
+            if not line.endswith("\n"):
+                break
+            try:
+                processes.append(json.loads(line))
+            except json.JSONDecodeError as error:
+                raise CheckpointError(
+                    f"{self.processes_path} line {number} is not JSON ({error.msg}); mend or delete that line, which records "
+                    "one process of the run (its machine, start and seconds)."
+                ) from None
+        return processes
 
     def write_eval(
         self, returns: dict[str, np.ndarray], seeds_by_sampler: dict[str, np.ndarray], train_seconds: float, resumed_at_update: int
