@@ -19,11 +19,13 @@ except that the 2048 transitions come from `--num-envs` parallel environments of
 and `figure4.png` / `figure5.png`, laid out as the paper's figures: one panel per env and
 sampler, CNAP (red) against PPO (blue), and on Swimmer expand-all (green). `figure` draws the
 same figures from the `mujoco_curves.csv` of earlier reports, so that runs whose folders are gone
-(they are not committed) can be drawn beside new ones.
+(they are not committed) can be drawn beside new ones; `report` refuses to write over a
+`mujoco_curves.csv` that holds such runs' curves, unless given `--replace`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import io
@@ -32,8 +34,9 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Literal
 
@@ -98,6 +101,8 @@ class Args:
     """Folder that receives tables, curves and frames."""
     curves: tuple[Path, ...] = ()
     """For `figure` and `improvement`: the `mujoco_curves.csv` files of earlier reports (where two hold an env's agent, the last wins)."""
+    replace: bool = False
+    """For `report`: write over a `mujoco_curves.csv` that holds curves no run folder under --runs-dir holds (they are then lost)."""
 
 
 def selected_agents(args: Args) -> list[tuple[str, str]]:
@@ -170,14 +175,18 @@ def train_command(args: Args, env: str, agent: str) -> list[str] | None:
 
 def train(args: Args) -> None:
     """Trains every selected run that is not finished, `args.jobs` at a time."""
+    if args.jobs < 1:
+        raise SystemExit(f"error: --jobs must be positive; got {args.jobs}.")
     pending = [(run_name(env, agent), command) for env, agent in selected_runs(args)
                if (command := train_command(args, env, agent)) is not None]
+    if not pending:
+        print(f"every selected run under {args.runs_dir} is finished; nothing to train.")
     exit_if_failed(run_commands(pending, args.runs_dir, args.jobs, args.time_limit))
 
 
-STOPPED_EXITS = (0, 124, 143, -signal.SIGTERM)
-"""Exit codes of a training process that did not fail: finished, stopped by its --time-limit, stopped by SIGTERM (resumable;
--SIGTERM where the signal ended it before its handler was installed)."""
+STOPPED_EXITS = (0, 124, 130, 143, -signal.SIGTERM)
+"""Exit codes of a training process that did not fail: finished, stopped by its --time-limit, by Ctrl-C or by SIGTERM
+(resumable; -SIGTERM where the signal ended it before its handler was installed)."""
 
 
 def exit_if_failed(failed: list[str]) -> None:
@@ -192,13 +201,15 @@ def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int
 
     Each appends its output to `runs_dir/NAME.log` and, when it exits, a line with its wall
     seconds and exit code to `NAME.segments.jsonl`. After `time_limit` seconds the running ones
-    are stopped and the rest are not started. A command whose `seconds_needed(NAME)`, asked when
-    its turn comes, is more than the time left but fits a whole `time_limit` is passed over: it
-    waits for the next call, and the call ends sooner when nothing after it fits either.
+    are stopped (SIGTERM, once) and the rest are not started. A command whose
+    `seconds_needed(NAME)`, asked when its turn comes, is more than the time left but fits a
+    whole `time_limit` is passed over: it waits for the next call, and the call ends sooner
+    when nothing after it fits either. Ctrl-C or SIGTERM stops the running ones in the same way
+    and, once they have exited and their lines are written, ends the script with 130 or 143.
 
     Returns:
       The names of the commands that failed (an exit code not in `STOPPED_EXITS`), each of
-      whose log's last line was printed.
+      whose log's last `error:` line (or last line) was printed.
     """
     runs_dir.mkdir(parents=True, exist_ok=True)
     pending = list(pending)
@@ -215,38 +226,67 @@ def run_commands(pending: list[tuple[str, list[str]]], runs_dir: Path, jobs: int
     deadline = None if time_limit is None else time.monotonic() + time_limit
     running: list[tuple[str, subprocess.Popen, float]] = []
     failed: list[str] = []
-    while pending or running:
-        out_of_time = deadline is not None and time.monotonic() > deadline
-        while pending and len(running) < jobs and not out_of_time:
-            name, command = pending.pop(0)
-            if deadline is not None and seconds_needed is not None:
-                needed, left = seconds_needed(name), deadline - time.monotonic()
-                if left < needed <= time_limit:
-                    print(f"not started {name}: needs ~{needed:.0f} s, {left:.0f} s left; it waits for the next call", flush=True)
+    stopping: set[str] = set()
+    with _stop_signals() as received:
+        while pending or running:
+            out_of_time = bool(received) or (deadline is not None and time.monotonic() > deadline)
+            while pending and len(running) < jobs and not out_of_time:
+                name, command = pending.pop(0)
+                if deadline is not None and seconds_needed is not None:
+                    needed, left = seconds_needed(name), deadline - time.monotonic()
+                    if left < needed <= time_limit:
+                        print(f"not started {name}: needs ~{needed:.0f} s, {left:.0f} s left; it waits for the next call", flush=True)
+                        continue
+                log = (runs_dir / f"{name}.log").open("a")
+                print(f"start {name}: {' '.join(command)}", flush=True)
+                running.append((name, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=environment), time.monotonic()))
+            if out_of_time:
+                pending.clear()
+                for name, process, _ in running:
+                    if name not in stopping:
+                        stopping.add(name)
+                        process.terminate()
+                        why = "the time limit" if not received else signal.Signals(received[0]).name
+                        print(f"stopping {name} at {why}; repeat the command to resume it", flush=True)
+            for entry in list(running):
+                name, process, started = entry
+                if process.poll() is None:
                     continue
-            log = (runs_dir / f"{name}.log").open("a")
-            print(f"start {name}: {' '.join(command)}", flush=True)
-            running.append((name, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=environment), time.monotonic()))
-        if out_of_time:
-            pending.clear()
-            for name, process, _ in running:
-                process.terminate()
-                print(f"stopping {name} at the time limit; repeat the command to resume it", flush=True)
-        for entry in list(running):
-            name, process, started = entry
-            if process.poll() is None:
-                continue
-            running.remove(entry)
-            seconds = time.monotonic() - started
-            print(f"{name}: exit {process.returncode} after {seconds:.0f} s", flush=True)
-            if process.returncode not in STOPPED_EXITS:
-                failed.append(name)
-                log_lines = (runs_dir / f"{name}.log").read_text(errors="replace").strip().splitlines() or ["(empty)"]
-                print(f"  {name} failed: {log_lines[-1]} ({runs_dir / f'{name}.log'})", flush=True)
-            with (runs_dir / f"{name}.segments.jsonl").open("a") as segments:
-                segments.write(json.dumps({"seconds": round(seconds, 1), "exit": process.returncode}) + "\n")
-        time.sleep(1)
+                running.remove(entry)
+                _record_exit(name, process.returncode, time.monotonic() - started, runs_dir, failed)
+            time.sleep(1)
+    if received:
+        print(f"stopped by {signal.Signals(received[0]).name}; the runs keep their checkpoints: repeat the command to resume them.",
+              file=sys.stderr, flush=True)
+        raise SystemExit(128 + received[0])
     return failed
+
+
+@contextlib.contextmanager
+def _stop_signals() -> Iterator[list[int]]:
+    """The signals (Ctrl-C, SIGTERM) received during the block, first first; caught only in the main thread, which alone may."""
+    received: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield received
+        return
+    previous = {number: signal.signal(number, lambda number, frame: received.append(number)) for number in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield received
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+
+
+def _record_exit(name: str, exit_code: int, seconds: float, runs_dir: Path, failed: list[str]) -> None:
+    """Prints how the process `name` ended, adds it to `failed` if it failed, and appends its segment line."""
+    print(f"{name}: exit {exit_code} after {seconds:.0f} s", flush=True)
+    if exit_code not in STOPPED_EXITS:
+        failed.append(name)
+        log_lines = (runs_dir / f"{name}.log").read_text(errors="replace").replace("\r", "\n").strip().splitlines() or ["(empty)"]
+        reason = next((line for line in reversed(log_lines) if line.startswith("error:")), log_lines[-1])
+        print(f"  {name} failed: {reason} ({runs_dir / f'{name}.log'})", flush=True)
+    with (runs_dir / f"{name}.segments.jsonl").open("a") as segments:
+        segments.write(json.dumps({"seconds": round(seconds, 1), "exit": exit_code}) + "\n")
 
 
 def final_return(returns: np.ndarray, fraction: float = 0.1) -> np.ndarray:
@@ -358,6 +398,13 @@ def report(args: Args) -> None:
     found = selected_curves(args)
     if not found:
         raise SystemExit(f"error: no run folder under {args.runs_dir} holds a logged update of the selected agents; nothing was written.")
+    earlier = args.results_dir / "mujoco_curves.csv"
+    if earlier.is_file() and not args.replace and (lost := sorted(curve_keys(earlier) - set(found))):
+        raise SystemExit(
+            f"error: {earlier} holds curves that no run folder under {args.runs_dir} holds ({', '.join(map('/'.join, lost))}); "
+            "writing it would lose them, so nothing was written. Give another --results-dir (`figure --curves` draws both), "
+            "or pass --replace."
+        )
     curves: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = {}
     lines = ["# MuJoCo (Figures 4 and 5): ours", "",
              "Training return: per seed, the mean episode return over the last 10% of the updates; "
@@ -441,6 +488,12 @@ def improvement(args: Args) -> None:
     write_atomically(path, "\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"wrote {path}")
+
+
+def curve_keys(path: Path) -> set[tuple[str, str]]:
+    """The (env, agent) pairs whose curves a `mujoco_curves.csv` holds."""
+    with path.open(newline="") as file:
+        return {(row["env"], row["agent"]) for row in csv.DictReader(file)}
 
 
 def read_curves(paths: tuple[Path, ...], selected: list[tuple[str, str]]) -> dict[tuple[str, str], tuple[np.ndarray, np.ndarray]]:

@@ -2,7 +2,10 @@
 
 import dataclasses
 import json
+import os
+import signal
 import sys
+import threading
 
 import matplotlib.image
 import numpy as np
@@ -55,6 +58,16 @@ def test_mujoco_report_splits_a_lanes_run_into_its_samplers(tmp_path, load_exper
     assert "| humanoid | PPO | 2 | 6,144 | 8.0 +- 5.0 | 7.0 +- 5.0 at 4,096 | 7.0 +- 1.0 | 7.0 +- 1.0 | nan | 90 / 151 / 30 | cpu + H200 |" in table
     # One row of panels, humanoid's: humanoidstandup has no runs here.
     assert matplotlib.image.imread(tmp_path / "results" / "figure5.png").shape[:2] == (385, 1760)
+
+    # A curve of the earlier report that no run folder holds any more is not written over.
+    written = tmp_path / "results" / "mujoco_curves.csv"
+    with_swimmer = written.read_text() + "swimmer,ppo,0,1,2048,5.0000\n"
+    written.write_text(with_swimmer)
+    with pytest.raises(SystemExit, match=r"holds curves that no run folder under .* holds \(swimmer/ppo\); writing it would lose them"):
+        script.report(args)
+    assert written.read_text() == with_swimmer
+    script.report(dataclasses.replace(args, replace=True))
+    assert "swimmer" not in written.read_text()
 
 
 def test_mujoco_figure_draws_from_the_curves_csvs_of_earlier_reports(tmp_path, load_experiment):
@@ -124,9 +137,9 @@ def test_a_report_without_runs_writes_nothing_over_earlier_results(tmp_path, loa
     assert not (results / "mujoco.md").exists()
 
 
-def test_a_failed_training_process_is_named_with_its_last_log_line(tmp_path, load_experiment, capsys):
+def test_a_failed_training_process_is_named_with_its_last_error_line(tmp_path, load_experiment, capsys):
     script = load_experiment("mujoco_figures")
-    fails = [sys.executable, "-c", "import sys; print('error: the disk is full.'); sys.exit(1)"]
+    fails = [sys.executable, "-c", "import sys; print('error: the disk is full.'); print('  step 8: what came before'); sys.exit(1)"]
     stops = [sys.executable, "-c", "import sys; sys.exit(124)"]
     assert script.run_commands([("fails", fails), ("stops", stops)], tmp_path, jobs=2) == ["fails"]
     assert f"  fails failed: error: the disk is full. ({tmp_path / 'fails.log'})" in capsys.readouterr().out
@@ -139,3 +152,19 @@ def test_figure_names_a_missing_curves_file_in_one_sentence(tmp_path, load_exper
     args = script.Args(command="figure", curves=(tmp_path / "gone.csv",), results_dir=tmp_path / "results")
     with pytest.raises(SystemExit, match=f"--curves {tmp_path / 'gone.csv'}: no such file"):
         script.figures_from_curves(args)
+
+
+def test_a_signal_stops_the_training_processes_once_records_them_and_ends_the_script(tmp_path, load_experiment, capsys):
+    script = load_experiment("mujoco_figures")
+    # Stops 2 s after its SIGTERM, as a run that finishes its chunk first; it must be asked once.
+    slow_to_stop = [sys.executable, "-c", "import signal, sys, time; signal.signal(signal.SIGTERM, lambda *_: (time.sleep(2), "
+                    "sys.exit(143))); print('training', flush=True); time.sleep(60)"]
+    threading.Timer(3, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    with pytest.raises(SystemExit) as stopped:
+        script.run_commands([("first", slow_to_stop), ("second", slow_to_stop)], tmp_path, jobs=1)
+    assert stopped.value.code == 128 + signal.SIGTERM
+    out, err = capsys.readouterr()
+    assert out.count("stopping first at SIGTERM; repeat the command to resume it") == 1
+    assert "start second" not in out
+    assert json.loads((tmp_path / "first.segments.jsonl").read_text())["exit"] == 128 + signal.SIGTERM
+    assert err == "stopped by SIGTERM; the runs keep their checkpoints: repeat the command to resume them.\n"
