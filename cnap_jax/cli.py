@@ -96,7 +96,8 @@ def check_agent_overrides(kind: str, overridden: list[str]) -> None:
     """Raises ConfigError naming the overridden AgentConfig fields that agent `kind` ignores (CNAP's, for ppo)."""
     ignored = [f"agent.{name}" for name in overridden if kind != "cnap" and name in CNAP_ONLY_FIELDS]
     if ignored:
-        raise ConfigError(f"{', '.join(ignored)} only apply to the cnap agent; drop them or pass --agent cnap.")
+        verb, pronoun = ("applies", "it") if len(ignored) == 1 else ("apply", "them")
+        raise ConfigError(f"{', '.join(ignored)} only {verb} to the cnap agent; drop {pronoun} or pass --agent cnap.")
 
 
 def total_steps_rounding(ppo: PPOConfig) -> str | None:

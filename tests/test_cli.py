@@ -41,7 +41,7 @@ def test_the_ablation_flags_reach_the_config_and_cnap_only_ones_are_refused_for_
     assert config == dataclasses.replace(
         preset("mountaincar", "authors"), agent=dataclasses.replace(
             preset("mountaincar", "authors").agent, kind="cnap", planning="zeroed", executor="cartpole_tree"))
-    with pytest.raises(ConfigError, match="agent.planning only apply to the cnap agent"):
+    with pytest.raises(ConfigError, match="agent.planning only applies to the cnap agent; drop it or"):
         cli.config_from_args(tyro.cli(cli.TrainArgs, args=["--env", "mountaincar", "--planning", "none"]))
 
 
