@@ -133,6 +133,7 @@ def test_reading_a_run_logs_no_read_only_notice(reference_run, caplog):
 def test_readers_pass_over_a_checkpoint_that_rotation_removes_while_it_is_read(tmp_path, reference_run, monkeypatch):
     run_dir = tmp_path / "run"
     shutil.copytree(reference_run.run_dir, run_dir)
+    (run_dir / "eval.json").unlink()  # A live run: a finished one would be read from its params/.
     newest = max(int(path.name) for path in (run_dir / "checkpoints").iterdir())
     read = checkpoints._restore_step
     listed_once = []

@@ -74,16 +74,24 @@ def test_evaluate_falls_back_to_the_final_params_without_checkpoints(tmp_path, r
     assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes x 2 seed(s)" in capsys.readouterr().out
 
 
-def test_evaluate_warns_about_a_corrupt_checkpoint_in_one_line(tmp_path, reference_run, capfd):
+@pytest.mark.parametrize("finished", [False, True], ids=["unfinished", "finished"])
+def test_evaluate_warns_about_a_corrupt_checkpoint_in_one_line(tmp_path, reference_run, capfd, finished):
     run_dir = tmp_path / "run"
     shutil.copytree(reference_run.run_dir, run_dir)
+    if not finished:
+        (run_dir / "eval.json").unlink()
     newest = max(int(path.name) for path in (run_dir / "checkpoints").iterdir())
     (run_dir / "checkpoints" / str(newest) / "meta" / "metadata").write_text('{"update": ')
     capfd.readouterr()
-    assert evaluate.main([str(run_dir), "--episodes", "1"]) == 0
+    assert evaluate.main([str(run_dir), "--episodes", "5"]) == 0
     captured = capfd.readouterr()
-    assert problem_lines(captured.err) == [f"warning: {run_dir}: checkpoint {newest} is unusable (JSONDecodeError: Expecting value: line 1 column 12 (char 11)); using {newest - 2}."]
-    assert f"checkpoint {newest - 2} of " in captured.out
+    # A finished run's params/ are its last update's: the evaluation is the run's own, not an older checkpoint's.
+    using = "its final params/" if finished else str(newest - 2)
+    assert problem_lines(captured.err) == [f"warning: {run_dir}: checkpoint {newest} is unusable (JSONDecodeError: Expecting value: line 1 column 12 (char 11)); using {using}."]
+    assert f"checkpoint {newest if finished else newest - 2} of " in captured.out
+    if finished:
+        greedy = json.loads((run_dir / "eval.json").read_text())["greedy"]
+        assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes" in captured.out
 
 
 def test_evaluate_says_in_one_sentence_that_its_frames_cannot_be_written(reference_run, tmp_path, capsys):

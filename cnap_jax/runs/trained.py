@@ -141,7 +141,8 @@ def check_executor_unchanged(folder: RunFolder) -> None:
 
 
 def load_run(run_dir: Path | str) -> TrainedRun:
-    """Restores the newest good checkpoint of a run folder, or its final `params/` without `checkpoints/` or without a usable one.
+    """Restores the newest good checkpoint of a run folder, or its final `params/` without `checkpoints/`, without a usable one,
+    or where a finished run's last checkpoint is unusable.
 
     Newer checkpoints that were unusable are warned about; one that a live run's rotation
     removes while it is read is passed over silently (see `restore_latest`).
@@ -164,8 +165,14 @@ def load_run(run_dir: Path | str) -> TrainedRun:
         # A finished run's params/ are its last update's: nothing is lost without the checkpoints.
         warnings.warn(f"{run_dir}: no checkpoint is usable ({first_line(error)}); using its final params/.", stacklevel=2)
         return _load_final_params(folder)
+    finished = folder.is_evaluated() and folder.params_path.is_dir()
+    # A finished run's params/ are its last update's: newer than a checkpoint left behind a rejected one.
+    use_final = finished and checkpoint.step < checkpoint.config.ppo.num_updates
     for step, reason in checkpoint.rejected:
-        warnings.warn(f"{run_dir}: checkpoint {step} is unusable ({reason}); using {checkpoint.step}.", stacklevel=2)
+        using = "its final params/" if use_final else str(checkpoint.step)
+        warnings.warn(f"{run_dir}: checkpoint {step} is unusable ({reason}); using {using}.", stacklevel=2)
+    if use_final:
+        return _load_final_params(folder)
     state = checkpoint.state
     return TrainedRun(run_dir, trainer_for(checkpoint.config), state.params, state.obs_stats, checkpoint.step)
 
