@@ -98,9 +98,10 @@ def evaluate_run(args: EvaluateArgs) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(EvaluateArgs, args=argv, prog="python -m cnap_jax.evaluate")
-    if args.episodes < 1:
-        print(f"error: episodes must be positive; got {args.episodes}.", file=sys.stderr)
-        return 2
+    for flag, value in (("episodes", args.episodes), ("width", args.width), ("height", args.height), ("fps", args.fps)):
+        if value < 1:
+            print(f"error: {flag} must be positive; got {value}.", file=sys.stderr)
+            return 2
     try:
         for flag, path, example in (("--video", args.video, "episode.mp4"), ("--frames", args.frames, "frames.png")):
             if path is not None:

@@ -139,3 +139,10 @@ def test_a_cnap_run_whose_executor_folder_changed_is_refused_in_one_sentence_in_
     shutil.rmtree(executor)
     assert evaluate.main([str(run_dir), "--episodes", "1"]) == 2
     assert capsys.readouterr().err.startswith("error: agent.executor must be one of ")
+
+
+@pytest.mark.parametrize("flag", ["--episodes", "--width", "--height", "--fps"])
+def test_evaluate_refuses_sizes_below_one_before_evaluating(tmp_path, flag, capsys):
+    assert evaluate.main([str(tmp_path), flag, "0"]) == 2
+    captured = capsys.readouterr()
+    assert captured.err == f"error: {flag[2:]} must be positive; got 0.\n" and captured.out == ""
