@@ -108,8 +108,9 @@ def test_no_usable_checkpoint_stops_and_changes_nothing(tmp_path, reference_run,
     capsys.readouterr()
     assert main(["--resume", str(run_dir)]) == 2
     error = capsys.readouterr().err
-    assert error.startswith("error: no usable checkpoint in ")
+    assert error.startswith("error: no usable checkpoint in ") and error.count("\n") == 1, "one line"
     assert all(f"step {step}: JSONDecodeError" in error for step in saved_steps(run_dir))
+    assert error.endswith(f"; move {run_dir} aside and train the run again with the command that made it.\n")
     assert folder_snapshot(run_dir) == before
 
 

@@ -119,7 +119,8 @@ def test_evaluate_uses_a_finished_runs_params_when_no_checkpoint_is_usable(tmp_p
     assert evaluate.main([str(run_dir), "--episodes", "5"]) == 0
     captured = capfd.readouterr()
     lines = problem_lines(captured.err)
-    assert len(lines) == 1 and lines[0].startswith(f"warning: {run_dir}: no checkpoint is usable (") and lines[0].endswith("; using its final params/.")
+    assert len(lines) == 1 and lines[0].startswith(f"warning: {run_dir}: no checkpoint is usable (step ") and lines[0].endswith("); using its final params/.")
+    assert "move" not in lines[0], "no advice to train it again: nothing is lost"
     greedy = json.loads((run_dir / "eval.json").read_text())["greedy"]
     assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes x 2 seed(s)" in captured.out
 

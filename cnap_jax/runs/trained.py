@@ -26,7 +26,7 @@ from cnap_jax.envs import make_env
 from cnap_jax.failures import first_line
 from cnap_jax.runs.episodes import act_on_raw_obs, record_episode
 from cnap_jax.runs.folder import RunFolder
-from cnap_jax.training.checkpoints import CheckpointError, restore_latest
+from cnap_jax.training.checkpoints import CheckpointError, NoUsableCheckpoint, restore_latest
 from cnap_jax.training.loop import Trainer, make_train
 from cnap_jax.training.records import TrainState
 
@@ -163,7 +163,8 @@ def load_run(run_dir: Path | str) -> TrainedRun:
         if not (folder.is_evaluated() and folder.params_path.is_dir()):
             raise
         # A finished run's params/ are its last update's: nothing is lost without the checkpoints.
-        warnings.warn(f"{run_dir}: no checkpoint is usable ({first_line(error)}); using its final params/.", stacklevel=2)
+        reasons = error.reasons if isinstance(error, NoUsableCheckpoint) else first_line(error)
+        warnings.warn(f"{run_dir}: no checkpoint is usable ({reasons}); using its final params/.", stacklevel=2)
         return _load_final_params(folder)
     finished = folder.is_evaluated() and folder.params_path.is_dir()
     # A finished run's params/ are its last update's: newer than a checkpoint left behind a rejected one.

@@ -59,6 +59,15 @@ class CheckpointError(RuntimeError):
     """No usable checkpoint, or one trained with another configuration; the message says which and why."""
 
 
+class NoUsableCheckpoint(CheckpointError):
+    """Every checkpoint of a run is unusable; `reasons` says why for each step, the message also what to do."""
+
+    def __init__(self, directory: Path, reasons: str):
+        super().__init__(f"no usable checkpoint in {directory} ({reasons}); move {directory.parent} aside and train the run "
+                         "again with the command that made it.")
+        self.reasons = reasons
+
+
 @dataclasses.dataclass(frozen=True)
 class CheckpointSettings:
     """How often a run is checkpointed; saved with every step so that a resumed run keeps them."""
@@ -309,8 +318,7 @@ def _restore_newest_usable(
     if not rejected:
         raise CheckpointError(f"{directory} holds no checkpoint yet: its run is still starting, or stopped before its first "
                               "checkpoint (then start it again with the command that made it).")
-    reasons = "".join(f"\n  step {step}: {reason}" for step, reason in rejected)
-    raise CheckpointError(f"no usable checkpoint in {directory}{reasons}")
+    raise NoUsableCheckpoint(directory, "; ".join(f"step {step}: {reason}" for step, reason in rejected))
 
 
 def has_checkpoint(run_dir: Path, after: int = -1) -> bool:
