@@ -483,7 +483,10 @@ def improvement(args: Args) -> None:
     args.results_dir.mkdir(parents=True, exist_ok=True)
     sources = ", ".join(f"`{path}`" for path in args.curves)
     lines = ["# MuJoCo (Figures 4 and 5): CNAP against PPO", "", f"From {sources}.", ""]
-    lines += improvement_lines(read_curves(args.curves, selected_agents(args)))
+    curves = read_curves(args.curves, selected_agents(args))
+    if not any(agent != "ppo" and (env, "ppo") in curves for env, agent in curves):
+        raise SystemExit(f"error: {', '.join(map(str, args.curves))} hold no CNAP curve beside PPO's of the selected envs; nothing was written.")
+    lines += improvement_lines(curves)
     path = args.results_dir / "mujoco_improvement.md"
     write_atomically(path, "\n".join(lines) + "\n")
     print("\n".join(lines))
@@ -568,14 +571,19 @@ def frames(args: Args) -> None:
     rendering.select_gl_backend()  # Before mujoco is imported.
     from matplotlib.figure import Figure
 
+    from cnap_jax.runs.folder import RunFolder
     from cnap_jax.runs.trained import load_run, record_seed_episode
+
+    def trained(name: str) -> bool:  # What load_run reads: a checkpoint, or a finished run's params/.
+        folder = RunFolder(args.runs_dir / name)
+        return folder.has_checkpoint() or folder.params_path.is_dir()
 
     args.results_dir.mkdir(parents=True, exist_ok=True)
     for env in (env for figure in args.figures for env in FIGURES[figure] if not args.envs or env in args.envs):
         rows = []
         for agent, label in (("ppo", "PPO"), ("manual_gaussian", "CNAP (Manual-Gaussian)")):
             candidates = (agent, LANES) if agent in SAMPLERS else (agent,)
-            found = [name for name in candidates if (args.runs_dir / run_name(env, name) / "checkpoints").exists()]
+            found = [name for name in candidates if trained(run_name(env, name))]
             run = load_run(args.runs_dir / run_name(env, found[0])) if found else None
             if run is None or (found[0] == LANES and agent not in run.config.agent.samplers):
                 continue
@@ -586,6 +594,8 @@ def frames(args: Args) -> None:
             title = f"{label}: seed 0 after {run.step} updates, return {episode_return:.1f} over {len(episode)} steps"
             rows.append((title, rendering.frame_strip(episode)))
         if not rows:
+            print(f"no frames of {env}: no run folder under {args.runs_dir} holds a checkpoint or final params/ of PPO or CNAP "
+                  "(Manual-Gaussian)", flush=True)
             continue
         figure = Figure(figsize=(16, 2.3 * len(rows)))
         for index, (title, strip) in enumerate(rows):

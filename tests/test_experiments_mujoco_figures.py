@@ -168,3 +168,13 @@ def test_a_signal_stops_the_training_processes_once_records_them_and_ends_the_sc
     assert "start second" not in out
     assert json.loads((tmp_path / "first.segments.jsonl").read_text())["exit"] == 128 + signal.SIGTERM
     assert err == "stopped by SIGTERM; the runs keep their checkpoints: repeat the command to resume them.\n"
+
+
+def test_improvement_without_a_cnap_and_ppo_pair_writes_nothing(tmp_path, load_experiment):
+    script = load_experiment("mujoco_figures")
+    curves = tmp_path / "mujoco_curves.csv"
+    curves.write_text("env,agent,seed,update,env_steps,episode_return\nhumanoid,ppo,0,1,2048,5.0\n")
+    args = script.Args(command="improvement", curves=(curves,), results_dir=tmp_path / "results")
+    with pytest.raises(SystemExit, match="hold no CNAP curve beside PPO's of the selected envs; nothing was written"):
+        script.improvement(args)
+    assert not (tmp_path / "results" / "mujoco_improvement.md").exists()
