@@ -82,6 +82,23 @@ def _os_error_sentence(error: OSError) -> str:
     return sentences.get(error.errno, f"{path}: {error.strerror or first_line(error)}.")
 
 
+def check_script_arguments(positive: dict[str, float | None], folders: dict[str, Path]) -> None:
+    """Ends a script of `experiments/` in one sentence, before any work, on a bad size or folder.
+
+    Args:
+      positive: flag -> a value that must be at least 1 (None: not given).
+      folders: flag -> a folder that must be writable, or creatable (`check_writable_folder`).
+    """
+    for flag, value in positive.items():
+        if value is not None and value < 1:
+            raise SystemExit(f"error: {flag} must be positive; got {value}.")
+    for flag, folder in folders.items():
+        try:
+            check_writable_folder(folder, flag)
+        except ConfigError as error:
+            raise SystemExit(f"error: {error}") from None
+
+
 def check_writable_folder(out: Path, flag: str = "--out", given: Path | None = None) -> None:
     """Raises ConfigError unless `out`, or the nearest folder above it that exists, is a writable folder.
 

@@ -32,9 +32,9 @@ import jax
 import numpy as np
 import tyro
 
-from cnap_jax.config import ConfigError, TrainConfig, preset
+from cnap_jax.config import TrainConfig, preset
 from cnap_jax.envs import make_env
-from cnap_jax.failures import check_writable_folder, exit_process, write_atomically
+from cnap_jax.failures import check_script_arguments, exit_process, write_atomically
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
 from cnap_jax.progress import PhaseSeconds, use_compilation_cache
 from cnap_jax.runs.episodes import evaluate_seeds
@@ -321,18 +321,16 @@ def load_store(results_dir: Path) -> tuple[dict, dict[str, Row]]:
     store = results_dir / "mountaincar_rows.json"
     if not store.exists():
         return {}, {}
-    saved = json.loads(store.read_text())
-    return saved["settings"], {key: Row(**row) for key, row in saved["rows"].items()}
+    try:
+        saved = json.loads(store.read_text())
+        return saved["settings"], {key: Row(**row) for key, row in saved["rows"].items()}
+    except (ValueError, KeyError, TypeError, AttributeError) as error:  # Truncated, edited, or of another script's version.
+        raise SystemExit(f"error: {store} does not read as this script's store of rows ({type(error).__name__}: {error}); "
+                         "restore it (git checkout, if it is committed) or choose another --results-dir.") from None
 
 
 def run_measure(args: Measure) -> None:
-    for flag, value in (("--seeds", args.seeds), ("--eval-episodes", args.eval_episodes)):
-        if value < 1:
-            raise SystemExit(f"error: {flag} must be positive; got {value}.")
-    try:
-        check_writable_folder(args.results_dir, "--results-dir")
-    except ConfigError as error:
-        raise SystemExit(f"error: {error}") from None
+    check_script_arguments({"--seeds": args.seeds, "--eval-episodes": args.eval_episodes}, {"--results-dir": args.results_dir})
     args.results_dir.mkdir(parents=True, exist_ok=True)
     store = args.results_dir / "mountaincar_rows.json"
     settings = dataclasses.asdict(Settings(args.seeds, args.eval_episodes, args.seed))

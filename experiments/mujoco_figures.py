@@ -175,8 +175,6 @@ def train_command(args: Args, env: str, agent: str) -> list[str] | None:
 
 def train(args: Args) -> None:
     """Trains every selected run that is not finished, `args.jobs` at a time."""
-    if args.jobs < 1:
-        raise SystemExit(f"error: --jobs must be positive; got {args.jobs}.")
     pending = [(run_name(env, agent), command) for env, agent in selected_runs(args)
                if (command := train_command(args, env, agent)) is not None]
     if not pending:
@@ -610,6 +608,13 @@ def frames(args: Args) -> None:
 
 
 def main(args: Args) -> None:
+    from cnap_jax.failures import check_script_arguments
+
+    check_script_arguments(
+        {"--seeds": args.seeds, "--num-envs": args.num_envs, "--total-steps": args.total_steps, "--eval-episodes": args.eval_episodes,
+         "--jobs": args.jobs},
+        {"--runs-dir": args.runs_dir, "--results-dir": args.results_dir},
+    )
     {"train": train, "report": report, "figure": figures_from_curves, "improvement": improvement, "frames": frames}[args.command](args)
 
 

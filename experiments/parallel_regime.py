@@ -41,7 +41,7 @@ import numpy as np
 import tyro
 
 from cnap_jax.config import preset
-from cnap_jax.failures import write_atomically
+from cnap_jax.failures import check_script_arguments, write_atomically
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.provenance import code_version
 from cnap_jax.training.checkpoints import has_checkpoint
@@ -598,6 +598,11 @@ def main(args: Args) -> None:
     for field, given, known in (("envs", args.envs, ENVS), ("agents", args.agents, AGENTS)):
         if set(given) - set(known):
             raise SystemExit(f"error: --{field} {sorted(set(given) - set(known))} are not among {', '.join(known)}.")
+    check_script_arguments(
+        {"--seeds": args.seeds, "--total-steps": args.total_steps, "--num-envs": args.num_envs, "--unroll-length": args.unroll_length,
+         "--eval-episodes": args.eval_episodes, "--checkpoint-every": args.checkpoint_every},
+        {"--runs-dir": args.runs_dir, "--results-dir": args.results_dir},
+    )
     {"train": train, "report": report, "brax": train_brax}[args.command](args)
 
 

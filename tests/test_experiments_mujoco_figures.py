@@ -178,3 +178,15 @@ def test_improvement_without_a_cnap_and_ppo_pair_writes_nothing(tmp_path, load_e
     with pytest.raises(SystemExit, match="hold no CNAP curve beside PPO's of the selected envs; nothing was written"):
         script.improvement(args)
     assert not (tmp_path / "results" / "mujoco_improvement.md").exists()
+
+
+@pytest.mark.parametrize("script_name", ["mujoco_figures", "parallel_regime"])
+def test_sizes_below_one_and_unwritable_folders_are_refused_before_any_work(tmp_path, load_experiment, script_name):
+    script = load_experiment(script_name)
+    with pytest.raises(SystemExit, match="^error: --num-envs must be positive; got 0.$"):
+        script.main(script.Args(command="train", num_envs=0, runs_dir=tmp_path / "runs"))
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit, match=f"^error: --runs-dir {blocker / 'runs'}: {blocker} is a file, not a folder"):
+        script.main(script.Args(command="train", runs_dir=blocker / "runs"))
+    assert not (tmp_path / "runs").exists()
