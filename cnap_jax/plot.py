@@ -11,18 +11,15 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import tyro
 
 from cnap_jax.config import ConfigError
-from cnap_jax.failures import check_writable_file, first_line
+from cnap_jax.failures import check_writable_file
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
-from cnap_jax.runs.folder import RunFolder
-from cnap_jax.training.checkpoints import CheckpointError
+from cnap_jax.runs.folder import RunFolder, read_run_file
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,14 +36,6 @@ class PlotArgs:
     """One label per run folder; runs with the same label are pooled over their seeds. Default: PPO, CNAP-R or CNAP-B."""
     title: str | None = None
     """Figure title; default: the runs' environments."""
-
-
-def _read(path: Path, read: Callable[[], Any]) -> Any:
-    """`read()` of the run folder's file `path`, or a ValueError that names the file and why it does not read."""
-    try:
-        return read()
-    except (OSError, ValueError, KeyError, TypeError, IndexError, CheckpointError) as error:
-        raise ValueError(f"{path} does not read as a run folder's {path.name} ({type(error).__name__}: {first_line(error)}).") from error
 
 
 def curves_from_runs(
@@ -71,8 +60,8 @@ def curves_from_runs(
         raise ValueError("give at least one run folder.")
     for index, run_dir in enumerate(run_dirs):
         folder = RunFolder(Path(run_dir))
-        config = _read(folder.config_path, folder.read_config)
-        metrics = _read(folder.metrics_path, folder.read_metrics)
+        config = read_run_file(folder.config_path, folder.read_config)
+        metrics = read_run_file(folder.metrics_path, folder.read_metrics)
         if metric not in metrics:
             raise ValueError(f"{run_dir}/{folder.metrics_path.name} has no column {metric!r}.")
         label = labels[index] if labels is not None else paper_label(config.agent.kind, config.agent.executor)

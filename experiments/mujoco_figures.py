@@ -38,7 +38,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import tyro
@@ -345,24 +345,34 @@ def format_phase_seconds(phases: dict[str, float]) -> str:
 
 
 def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
-    """The curves of one run folder by agent (each sampler of a lanes run); {} before its first logged update."""
-    from cnap_jax.runs.folder import RunFolder
+    """The curves of one run folder by agent (each sampler of a lanes run); {} before its first logged update.
+
+    A file of the run that does not read ends the script in one sentence naming it.
+    """
+    from cnap_jax.runs.folder import RunFolder, read_run_file
 
     folder = RunFolder(args.runs_dir / run_name(env, agent))
+
+    def read(path: Path, reader: Callable[[], Any]) -> Any:
+        try:
+            return read_run_file(path, reader)
+        except ValueError as error:
+            raise SystemExit(f"error: {error} Mend or move aside {path}, then report again.") from None
+
     if not folder.metrics_path.exists():
         return {}
-    metrics = folder.read_metrics()
+    metrics = read(folder.metrics_path, folder.read_metrics)
     if not metrics["update"].size:
         return {}
-    steps, returns = metrics["train/env_steps"][0], metrics["train/episode_return"]
-    evaluation = folder.read_eval()
+    steps, returns = read(folder.metrics_path, lambda: (metrics["train/env_steps"][0], metrics["train/episode_return"]))
+    evaluation = read(folder.eval_path, folder.read_eval)
     segments = args.runs_dir / f"{run_name(env, agent)}.segments.jsonl"
-    wall = sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()) if segments.exists() else float("nan")
-    card = card_of_run(folder, evaluation)
-    phases = phase_seconds_of_run(folder)
+    wall = read(segments, lambda: sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines())) if segments.exists() else float("nan")
+    card = read(folder.processes_path, lambda: card_of_run(folder, evaluation))
+    phases = read(folder.processes_path, lambda: phase_seconds_of_run(folder))
     if agent != LANES:
         return {agent: Curve(metrics["update"], steps, returns, evaluation, card, wall, 1, phases)}
-    lanes = folder.read_config().seeds_by_sampler()
+    lanes = read(folder.config_path, lambda: folder.read_config().seeds_by_sampler())
     return {
         sampler: Curve(metrics["update"], steps, returns[seeds], evaluation.get("lanes", {}).get(sampler, {}), card, wall, len(lanes), phases)
         for sampler, seeds in lanes.items()
@@ -419,7 +429,7 @@ def report(args: Args) -> None:
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     table = io.StringIO()
     writer = csv.writer(table)
-    writer.writerow(["env", "agent", "seed", "update", "env_steps", "episode_return"])
+    writer.writerow(CURVE_COLUMNS)
     shortest = {env: min(curve.updates[-1] for (run_env, _), curve in found.items() if run_env == env) for env, _ in found}
     for (env, agent), curve in found.items():
         curves[env, agent] = curve.steps, curve.returns
@@ -491,6 +501,10 @@ def improvement(args: Args) -> None:
     print(f"wrote {path}")
 
 
+CURVE_COLUMNS = ("env", "agent", "seed", "update", "env_steps", "episode_return")
+"""The columns of `mujoco_curves.csv`: one row per run, seed and update."""
+
+
 def curve_keys(path: Path) -> set[tuple[str, str]]:
     """The (env, agent) pairs whose curves a `mujoco_curves.csv` holds."""
     with path.open(newline="") as file:
@@ -506,7 +520,11 @@ def read_curves(paths: tuple[Path, ...], selected: list[tuple[str, str]]) -> dic
     for path in paths:
         with path.open(newline="") as file:
             by_run = {}
-            for row in csv.DictReader(file):
+            reader = csv.DictReader(file)
+            if not set(CURVE_COLUMNS) <= set(reader.fieldnames or ()):
+                raise SystemExit(f"error: --curves {path} is not a report's mujoco_curves.csv: it lacks the columns "
+                                 f"{', '.join(sorted(set(CURVE_COLUMNS) - set(reader.fieldnames or ())))}.")
+            for row in reader:
                 seeds = by_run.setdefault((row["env"], row["agent"]), {})
                 seeds.setdefault(int(row["seed"]), {})[int(row["update"])] = int(row["env_steps"]), float(row["episode_return"])
         rows.update(by_run)

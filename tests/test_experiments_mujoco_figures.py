@@ -190,3 +190,16 @@ def test_sizes_below_one_and_unwritable_folders_are_refused_before_any_work(tmp_
     with pytest.raises(SystemExit, match=f"^error: --runs-dir {blocker / 'runs'}: {blocker} is a file, not a folder"):
         script.main(script.Args(command="train", runs_dir=blocker / "runs"))
     assert not (tmp_path / "runs").exists()
+
+
+def test_a_damaged_run_file_or_curves_file_is_one_sentence_naming_it(tmp_path, load_experiment):
+    script = load_experiment("mujoco_figures")
+    runs = tmp_path / "runs"
+    write_run(runs / "humanoid-ppo", TrainConfig(env="humanoid", num_seeds=2), {"greedy": {"mean": 1.0, "std": 1.0}})
+    (runs / "humanoid-ppo" / "eval.json").write_text('{"greedy": ')
+    args = script.Args(command="report", envs=("humanoid",), agents=("ppo",), runs_dir=runs, results_dir=tmp_path / "results")
+    with pytest.raises(SystemExit, match=r"^error: .*eval.json does not read as a run folder's eval.json \(JSONDecodeError: .*\). Mend or move"):
+        script.report(args)
+    metrics = runs / "humanoid-ppo" / "metrics.csv"
+    with pytest.raises(SystemExit, match=f"^error: --curves {metrics} is not a report's mujoco_curves.csv: it lacks the columns agent, env, "):
+        script.figures_from_curves(dataclasses.replace(args, command="figure", curves=(metrics,)))

@@ -15,6 +15,7 @@ import dataclasses
 import json
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -22,13 +23,21 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
-from cnap_jax.failures import write_atomically
+from cnap_jax.failures import first_line, write_atomically
 from cnap_jax.progress import PhaseSeconds
 from cnap_jax.runs.episodes import summarize
 from cnap_jax.runs.provenance import machine
 from cnap_jax.runs.run_lock import LOCK_FILE, hold_run_folder
 from cnap_jax.training.checkpoints import CHECKPOINT_DIR, CheckpointError, config_from_json, config_to_json, has_checkpoint
 from cnap_jax.training.metrics_log import METRICS_FILE, read_metrics
+
+
+def read_run_file(path: Path, read: Callable[[], Any]) -> Any:
+    """`read()` of the run folder's file `path`, or a ValueError that names the file and why it does not read."""
+    try:
+        return read()
+    except (OSError, ValueError, KeyError, TypeError, IndexError, CheckpointError) as error:
+        raise ValueError(f"{path} does not read as a run folder's {path.name} ({type(error).__name__}: {first_line(error)}).") from error
 
 
 @dataclasses.dataclass(frozen=True)
