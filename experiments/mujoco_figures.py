@@ -344,21 +344,25 @@ def format_phase_seconds(phases: dict[str, float]) -> str:
     return f"{phases.get('compile', 0.0):.0f} / {train:.0f} / {phases.get('evaluate', 0.0):.0f}"
 
 
+def read_or_exit(path: Path, read: Callable[[], Any]) -> Any:
+    """`read()` of a file of the experiments' run folders, `path`; one that does not read ends the script in one sentence naming it."""
+    from cnap_jax.runs.folder import read_run_file
+
+    try:
+        return read_run_file(path, read)
+    except ValueError as error:
+        raise SystemExit(f"error: {error} Mend or move aside {path}, then run the command again.") from None
+
+
 def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     """The curves of one run folder by agent (each sampler of a lanes run); {} before its first logged update.
 
     A file of the run that does not read ends the script in one sentence naming it.
     """
-    from cnap_jax.runs.folder import RunFolder, read_run_file
+    from cnap_jax.runs.folder import RunFolder
 
     folder = RunFolder(args.runs_dir / run_name(env, agent))
-
-    def read(path: Path, reader: Callable[[], Any]) -> Any:
-        try:
-            return read_run_file(path, reader)
-        except ValueError as error:
-            raise SystemExit(f"error: {error} Mend or move aside {path}, then report again.") from None
-
+    read = read_or_exit
     if not folder.metrics_path.exists():
         return {}
     metrics = read(folder.metrics_path, folder.read_metrics)

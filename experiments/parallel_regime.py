@@ -220,7 +220,7 @@ def seconds_needed(args: Args, env: str, agent: str, seed: int | None) -> float:
 
 def brax_seconds_needed(args: Args, env: str) -> float:
     """A Brax run's expected wall seconds: the longest finished one of this env, else the known rate plus an allowance."""
-    finished = [json.loads(path.read_text())["seconds"] for path in (args.runs_dir / f"{env}-brax").glob("seed_*.json")]
+    finished = [MUJOCO.read_or_exit(path, lambda path=path: json.loads(path.read_text())["seconds"]) for path in (args.runs_dir / f"{env}-brax").glob("seed_*.json")]
     return max(finished) if finished else steps_per_seed(args, env) / known_rate("brax") + BRAX_ALLOWANCE_SECONDS
 
 
@@ -358,7 +358,7 @@ def last_scalar(events_dir: Path, tag: str) -> float:
 def provenance_of(runs_dir: Path, name: str) -> tuple[str, list[str]]:
     """The codes and the distinct commands queued for a unit."""
     path = runs_dir / f"{name}.provenance.jsonl"
-    lines = [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+    lines = MUJOCO.read_or_exit(path, lambda: [json.loads(line) for line in path.read_text().splitlines()]) if path.exists() else []
     return (" + ".join(dict.fromkeys(line["code"] for line in lines)) or "n/a",
             list(dict.fromkeys(" ".join(line["command"]) for line in lines)))
 
@@ -369,25 +369,26 @@ def our_series(args: Args, env: str, agent: str) -> Series | None:
     folder = RunFolder(run_dir)
     if not folder.metrics_path.exists():
         return None
-    metrics = folder.read_metrics()
+    metrics = MUJOCO.read_or_exit(folder.metrics_path, folder.read_metrics)
     if not metrics["update"].size:
         return None
-    config = folder.read_config()
+    config = MUJOCO.read_or_exit(folder.config_path, folder.read_config)
     code, commands = provenance_of(args.runs_dir, MUJOCO.run_name(env, agent))
     fresh = next((command.split() for command in commands if "--checkpoint-every" in command), None)
     every = int(fresh[fresh.index("--checkpoint-every") + 1]) if fresh else args.checkpoint_every
     timeline, compile_seconds = training_timeline(run_dir, config.ppo.num_updates, config.ppo.batch_size, every)
     seconds = np.array([timeline.get(int(update), math.nan) for update in metrics["update"]]) / config.num_seeds
-    evaluation = folder.read_eval()
+    evaluation = MUJOCO.read_or_exit(folder.eval_path, folder.read_eval)
     final = np.array([last_scalar(run_dir / TENSORBOARD_DIR / f"seed_{seed}", "eval/sampled_return")
                       for seed in range(config.num_seeds)] if evaluation else [])
-    processes = folder.read_processes()
+    processes = MUJOCO.read_or_exit(folder.processes_path, folder.read_processes)
     segments = args.runs_dir / f"{MUJOCO.run_name(env, agent)}.segments.jsonl"
     return Series(
         steps=metrics["train/env_steps"][0], seconds=np.broadcast_to(seconds, metrics["train/episode_return"].shape),
         returns=metrics["train/episode_return"], final_evaluation=final,
         compile_seconds=compile_seconds,
-        wall_seconds=sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()) if segments.exists() else math.nan,
+        wall_seconds=MUJOCO.read_or_exit(segments, lambda: sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()))
+        if segments.exists() else math.nan,
         card=MUJOCO.card_of_run(folder, evaluation), jax=" + ".join(dict.fromkeys(p["jax"] for p in processes)),
         code=code, commands=commands,
     )
@@ -395,7 +396,7 @@ def our_series(args: Args, env: str, agent: str) -> Series | None:
 
 def brax_series(args: Args, env: str) -> Series | None:
     """The finished Brax seeds of an env as a Series (each seed's own seconds); None if none finished."""
-    results = [json.loads(path.read_text()) for path in sorted((args.runs_dir / f"{env}-brax").glob("seed_*.json"))]
+    results = [MUJOCO.read_or_exit(path, lambda path=path: json.loads(path.read_text())) for path in sorted((args.runs_dir / f"{env}-brax").glob("seed_*.json"))]
     if not results:
         return None
     steps = np.array([point["step"] for point in results[0]["evals"]])

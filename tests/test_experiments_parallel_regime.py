@@ -173,6 +173,16 @@ def test_report_says_when_the_seconds_come_from_different_cards(tmp_path, load_e
     assert sentence not in sections["humanoid, at 81,920 env steps"]
 
 
+def test_a_damaged_brax_result_is_one_sentence_naming_it(tmp_path, load_experiment):
+    script = load_experiment("parallel_regime")
+    fabricate_brax(tmp_path, "humanoid", 0)
+    result = tmp_path / "humanoid-brax" / "seed_0.json"
+    result.write_text(result.read_text()[:20])
+    args = script.Args(command="train", envs=("humanoid",), runs_dir=tmp_path)
+    with pytest.raises(SystemExit, match=f"^error: {result} does not read as a run folder's seed_0.json \\(JSONDecodeError: .*Mend or move aside {result}"):
+        script.seconds_needed(args, "humanoid", "brax", 1)
+
+
 def test_a_report_without_runs_writes_nothing_over_the_earlier_report(tmp_path, load_experiment):
     script = load_experiment("parallel_regime")
     report = tmp_path / "results" / "parallel_regime.md"
