@@ -62,6 +62,8 @@ def curves_from_runs(
         folder = RunFolder(Path(run_dir))
         config = read_run_file(folder.config_path, folder.read_config)
         metrics = read_run_file(folder.metrics_path, folder.read_metrics)
+        if not metrics["update"].size:
+            raise ValueError(f"{run_dir}/{folder.metrics_path.name} holds no logged update yet.")
         if metric not in metrics:
             raise ValueError(f"{run_dir}/{folder.metrics_path.name} has no column {metric!r}.")
         label = labels[index] if labels is not None else paper_label(config.agent.kind, config.agent.executor)

@@ -62,7 +62,9 @@ def _agent_choice_checks(agent: AgentConfig, num_seeds: int) -> list[Check]:
         (
             agent.executor in SHIPPED_EXECUTORS or (Path(agent.executor) / MANIFEST_FILE).is_file(),
             f"agent.executor must be one of {', '.join(SHIPPED_EXECUTORS)} or the directory of a pretrained executor "
-            f"(with its {MANIFEST_FILE}); got {agent.executor!r}.",
+            f"(with its {MANIFEST_FILE}); got {agent.executor!r}, "
+            + (f"which holds no {MANIFEST_FILE}." if Path(agent.executor).exists() else
+               "which does not exist."),
         ),
         (agent.sampler in samplers, f"agent.sampler must be one of {', '.join(samplers)}; got {agent.sampler!r}."),
         (

@@ -79,7 +79,7 @@ def test_a_read_only_out_is_refused_before_anything_runs(tmp_path, capsys):
         (
             lambda tmp: ["--agent", "cnap", "--executor", str(tmp)],
             lambda tmp: "error: agent.executor must be one of erdos_renyi, binary, cartpole_tree or the directory of a pretrained executor "
-            f"(with its manifest.json); got '{tmp}'.\n",
+            f"(with its manifest.json); got '{tmp}', which holds no manifest.json.\n",
         ),
         (
             lambda tmp: ["--agent", "cnap", "--transition-coef", "inf"],

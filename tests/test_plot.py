@@ -65,4 +65,10 @@ def test_plot_names_a_file_that_does_not_read_and_refuses_no_runs(reference_run,
     assert capsys.readouterr().err.startswith(f"error: {broken / 'config.json'} does not read as a run folder's config.json (JSONDecodeError: ")
     assert plot.main(["--out", str(out)]) == 2
     assert capsys.readouterr().err == "error: give at least one run folder.\n"
+    starting = tmp_path / "starting"
+    shutil.copytree(reference_run.run_dir, starting)
+    metrics = starting / "metrics.csv"
+    metrics.write_text(metrics.read_text().splitlines(keepends=True)[0])  # Its header, before the first chunk's rows.
+    assert plot.main([str(starting), "--out", str(out)]) == 2
+    assert capsys.readouterr().err == f"error: {starting}/metrics.csv holds no logged update yet.\n"
     assert not out.exists()
