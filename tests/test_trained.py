@@ -46,6 +46,9 @@ def test_load_policy_acts_as_the_training_time_policy(reference_run, seed_index)
     policy = load_policy(reference.run_dir, seed_index=seed_index)
     np.testing.assert_array_equal(policy(obs, key), greedy)
     np.testing.assert_array_equal(policy(obs[3], key), greedy[3])
+    np.testing.assert_array_equal(policy(np.asarray(obs[3]).tolist(), key), greedy[3])  # An env outside JAX.
+    with pytest.raises(ValueError, match=r"obs must be \[2\] or \[B, 2\] \(mountaincar's observations\); got shape \(16, 1\)"):
+        policy(obs[:, :1], key)
     assert len(np.unique(np.asarray(greedy))) > 1, "a policy that does one thing everywhere tests little"
 
     sampled = load_policy(reference.run_dir, seed_index=seed_index, greedy=False)

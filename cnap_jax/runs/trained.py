@@ -211,11 +211,14 @@ def load_policy(run_dir: Path | str, seed_index: int = 0, greedy: bool = True) -
     observation_size = obs_stats.mean.shape[-1]
 
     @jax.jit
-    def policy_fn(obs: jax.Array, key: jax.Array) -> jax.Array:
+    def act(batch: jax.Array, key: jax.Array) -> jax.Array:
+        return act_on_raw_obs(run.trainer.agent, params, obs_stats, batch, key, env=env, config=config, greedy=greedy)
+
+    def policy_fn(obs: Any, key: jax.Array) -> jax.Array:
+        obs = jnp.asarray(obs, jnp.float32)  # A list or a NumPy array of an env outside JAX, too.
         if obs.ndim not in (1, 2) or obs.shape[-1] != observation_size:
             raise ValueError(f"obs must be [{observation_size}] or [B, {observation_size}] ({config.env}'s observations); got shape {obs.shape}.")
-        batch = obs if obs.ndim == 2 else obs[None]
-        actions = act_on_raw_obs(run.trainer.agent, params, obs_stats, batch, key, env=env, config=config, greedy=greedy)
+        actions = act(obs if obs.ndim == 2 else obs[None], key)
         return actions if obs.ndim == 2 else actions[0]
 
     return policy_fn
