@@ -45,6 +45,8 @@ def test_evaluate_cli_writes_a_video(reference_run, tmp_path, capsys):
 def test_evaluate_cli_on_a_folder_without_checkpoints(tmp_path, capsys):
     assert evaluate.main([str(tmp_path)]) == 2
     assert "holds no checkpoints/ folder: it is not a run folder of cnap_jax.train" in capsys.readouterr().err
+    assert evaluate.main([str(tmp_path / "typo")]) == 2
+    assert capsys.readouterr().err == f"error: {tmp_path / 'typo'}: there is no such folder.\n"
 
 
 @pytest.mark.slow

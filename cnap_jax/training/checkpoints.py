@@ -263,6 +263,8 @@ _LISTING_ATTEMPTS = 5
 
 def check_holds_checkpoints(run_dir: Path) -> None:
     """Raises CheckpointError, in one sentence, unless `run_dir` holds a checkpoints folder."""
+    if not Path(run_dir).exists():
+        raise CheckpointError(f"{run_dir}: there is no such folder.")
     if not (Path(run_dir) / CHECKPOINT_DIR).is_dir():
         raise CheckpointError(f"{run_dir} holds no {CHECKPOINT_DIR}/ folder: it is not a run folder of cnap_jax.train, or its "
                               "run is still starting or stopped before its first checkpoint (then start it again with the command that made it).")
