@@ -2,11 +2,12 @@
 
 `describe(error)` turns the failures a user can meet and fix (a full disk, a path that
 cannot be written, the device's memory, a run folder in use) into one sentence that says
-what happened, where, and what to do. `exit_process(code)` ends a command after a signal
-without the interpreter's finalization, which crashes while jax still compiles. `quiet_library_noise()` silences what orbax,
-tensorstore and asyncio print around such a failure: the tracebacks of their background
-threads and of the event loops they close, which bury the one useful line. It also puts JAX's
-warning about a compilation-cache entry it cannot read on one line.
+what happened, where, and what to do. `exit_process(code)` ends a command stopped by a
+signal without the interpreter's finalization, which crashes while jax still compiles.
+`quiet_library_noise()` silences what orbax, tensorstore and asyncio print around such a
+failure: the tracebacks of their background threads and of the event loops they close, which
+bury the one useful line. It also puts JAX's warning about a compilation-cache entry it cannot
+read on one line.
 """
 
 from __future__ import annotations
@@ -165,6 +166,8 @@ def exit_process(code: int) -> NoReturn:
     by then, so there is nothing left for the finalization to do.
     """
     if code in SIGNAL_EXIT_CODES:
+        if jax.distributed.is_initialized():  # What the skipped atexit handler does: leave the coordination service.
+            jax.distributed.shutdown()
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)

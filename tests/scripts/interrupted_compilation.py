@@ -22,6 +22,7 @@ def long_to_compile(x):
     return x
 
 
+signal.signal(signal.SIGINT, signal.default_int_handler)  # A pytest-xdist worker's children inherit SIGINT ignored.
 lowered = jax.jit(long_to_compile).lower(jnp.ones((8, 8)))
 threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT)).start()
 start = time.perf_counter()
