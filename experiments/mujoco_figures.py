@@ -354,6 +354,14 @@ def read_or_exit(path: Path, read: Callable[[], Any]) -> Any:
         raise SystemExit(f"error: {error} Mend or move aside {path}, then run the command again.") from None
 
 
+def wall_seconds(runs_dir: Path, name: str) -> float:
+    """The wall seconds of every process `run_commands` ran for `name`, from its `NAME.segments.jsonl`; NaN without one."""
+    segments = runs_dir / f"{name}.segments.jsonl"
+    if not segments.exists():
+        return float("nan")
+    return read_or_exit(segments, lambda: sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()))
+
+
 def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     """The curves of one run folder by agent (each sampler of a lanes run); {} before its first logged update.
 
@@ -362,21 +370,19 @@ def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     from cnap_jax.runs.folder import RunFolder
 
     folder = RunFolder(args.runs_dir / run_name(env, agent))
-    read = read_or_exit
     if not folder.metrics_path.exists():
         return {}
-    metrics = read(folder.metrics_path, folder.read_metrics)
+    metrics = read_or_exit(folder.metrics_path, folder.read_metrics)
     if not metrics["update"].size:
         return {}
-    steps, returns = read(folder.metrics_path, lambda: (metrics["train/env_steps"][0], metrics["train/episode_return"]))
-    evaluation = read(folder.eval_path, folder.read_eval)
-    segments = args.runs_dir / f"{run_name(env, agent)}.segments.jsonl"
-    wall = read(segments, lambda: sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines())) if segments.exists() else float("nan")
-    card = read(folder.processes_path, lambda: card_of_run(folder, evaluation))
-    phases = read(folder.processes_path, lambda: phase_seconds_of_run(folder))
+    steps, returns = read_or_exit(folder.metrics_path, lambda: (metrics["train/env_steps"][0], metrics["train/episode_return"]))
+    evaluation = read_or_exit(folder.eval_path, folder.read_eval)
+    wall = wall_seconds(args.runs_dir, run_name(env, agent))
+    card = read_or_exit(folder.processes_path, lambda: card_of_run(folder, evaluation))
+    phases = read_or_exit(folder.processes_path, lambda: phase_seconds_of_run(folder))
     if agent != LANES:
         return {agent: Curve(metrics["update"], steps, returns, evaluation, card, wall, 1, phases)}
-    lanes = read(folder.config_path, lambda: folder.read_config().seeds_by_sampler())
+    lanes = read_or_exit(folder.config_path, lambda: folder.read_config().seeds_by_sampler())
     return {
         sampler: Curve(metrics["update"], steps, returns[seeds], evaluation.get("lanes", {}).get(sampler, {}), card, wall, len(lanes), phases)
         for sampler, seeds in lanes.items()

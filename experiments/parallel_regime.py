@@ -382,13 +382,11 @@ def our_series(args: Args, env: str, agent: str) -> Series | None:
     final = np.array([last_scalar(run_dir / TENSORBOARD_DIR / f"seed_{seed}", "eval/sampled_return")
                       for seed in range(config.num_seeds)] if evaluation else [])
     processes = MUJOCO.read_or_exit(folder.processes_path, folder.read_processes)
-    segments = args.runs_dir / f"{MUJOCO.run_name(env, agent)}.segments.jsonl"
     return Series(
         steps=metrics["train/env_steps"][0], seconds=np.broadcast_to(seconds, metrics["train/episode_return"].shape),
         returns=metrics["train/episode_return"], final_evaluation=final,
         compile_seconds=compile_seconds,
-        wall_seconds=MUJOCO.read_or_exit(segments, lambda: sum(json.loads(line)["seconds"] for line in segments.read_text().splitlines()))
-        if segments.exists() else math.nan,
+        wall_seconds=MUJOCO.wall_seconds(args.runs_dir, MUJOCO.run_name(env, agent)),
         card=MUJOCO.card_of_run(folder, evaluation), jax=" + ".join(dict.fromkeys(p["jax"] for p in processes)),
         code=code, commands=commands,
     )

@@ -135,7 +135,7 @@ class RunFolder:
         return config_from_json(json.loads(self.config_path.read_text()))
 
     def record_process(self, resumed_at_update: int, executor_sha256: str | None = None) -> None:
-        """Appends this process's line to processes.jsonl: the update it starts from (0: a new run), its machine, the time
+        """Adds this process's line to processes.jsonl: the update it starts from (0: a new run), its machine, the time
         and, for CNAP, the checksum of the frozen executor it trains with (`executor_checksum`)."""
         self._write_processes([*self.read_processes(), {
             "resumed_at_update": resumed_at_update, **machine(),

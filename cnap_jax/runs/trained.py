@@ -157,17 +157,17 @@ def load_run(run_dir: Path | str) -> TrainedRun:
     check_executor_unchanged(folder)
     if not folder.checkpoints_path.is_dir() and folder.params_path.is_dir():
         return _load_final_params(folder)
+    # A finished run's params/ are its last update's: nothing is lost without its checkpoints, and
+    # they are newer than a checkpoint left behind a rejected one.
+    finished = folder.is_evaluated() and folder.params_path.is_dir()
     try:
         checkpoint = restore_latest(run_dir, abstract_train_state)
     except CheckpointError as error:
-        if not (folder.is_evaluated() and folder.params_path.is_dir()):
+        if not finished:
             raise
-        # A finished run's params/ are its last update's: nothing is lost without the checkpoints.
         reasons = error.reasons if isinstance(error, NoUsableCheckpoint) else first_line(error)
         warnings.warn(f"{run_dir}: no checkpoint is usable ({reasons}); using its final params/.", stacklevel=2)
         return _load_final_params(folder)
-    finished = folder.is_evaluated() and folder.params_path.is_dir()
-    # A finished run's params/ are its last update's: newer than a checkpoint left behind a rejected one.
     use_final = finished and checkpoint.step < checkpoint.config.ppo.num_updates
     for step, reason in checkpoint.rejected:
         using = "its final params/" if use_final else str(checkpoint.step)
