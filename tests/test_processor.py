@@ -133,6 +133,30 @@ def test_save_and_load_round_trip(tmp_path):
     jax.tree_util.tree_map(np.testing.assert_array_equal, processor, processor_params_of(params))
 
 
+def test_a_save_stopped_midway_keeps_the_old_executor(tmp_path, monkeypatch):
+    old, new = init_executor(jax.random.key(10), HIDDEN), init_executor(jax.random.key(11), HIDDEN)
+    save_executor(tmp_path / "mine", old, {"hidden": HIDDEN, "version": "old"})
+    real_save = processor_module.ocp.StandardCheckpointer.save
+
+    def save_then_interrupt(checkpointer, path, params, **kwargs):
+        real_save(checkpointer, path, params, **kwargs)
+        raise KeyboardInterrupt  # Ctrl-C after the new checkpoint, before the manifest.
+
+    monkeypatch.setattr(processor_module.ocp.StandardCheckpointer, "save", save_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        save_executor(tmp_path / "mine", new, {"hidden": HIDDEN, "version": "new"})
+    restored, manifest = restore_executor("mine", root=tmp_path)
+    assert manifest["version"] == "old"
+    jax.tree_util.tree_map(np.testing.assert_array_equal, restored, old)
+
+    monkeypatch.setattr(processor_module.ocp.StandardCheckpointer, "save", real_save)
+    save_executor(tmp_path / "mine", new, {"hidden": HIDDEN, "version": "new"})
+    restored, manifest = restore_executor("mine", root=tmp_path)
+    assert manifest["version"] == "new"
+    jax.tree_util.tree_map(np.testing.assert_array_equal, restored, new)
+    assert sorted(path.name for path in (tmp_path / "mine").iterdir()) == ["checkpoint", "manifest.json"]
+
+
 def test_a_corrupt_shipped_executor_is_rebuilt_where_it_is_read(tmp_path, monkeypatch):
     monkeypatch.setattr(processor_module, "default_executor_root", lambda: tmp_path)
     with pytest.raises(ExecutorLoadError, match=f"--out {tmp_path / 'binary'}`"):

@@ -60,6 +60,8 @@ import functools
 import hashlib
 import importlib.resources
 import json
+import shutil
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -264,7 +266,11 @@ def params_sha256(params: Any) -> str:
 
 
 def save_executor(directory: Path, executor_params: Any, manifest: dict) -> dict:
-    """Writes an orbax checkpoint of the Executor's variables and a JSON manifest.
+    """Writes an orbax checkpoint of the Executor's variables and a JSON manifest, replacing both at once.
+
+    Both are written beside the old ones first and then renamed into place with
+    SIGINT and SIGTERM held back, so that a save stopped midway leaves the old
+    executor whole (only SIGKILL during the renames can part them).
 
     Args:
       directory: where to write ``checkpoint/`` and ``manifest.json`` (replaced).
@@ -276,11 +282,25 @@ def save_executor(directory: Path, executor_params: Any, manifest: dict) -> dict
     """
     directory = Path(directory).absolute()
     directory.mkdir(parents=True, exist_ok=True)
+    checkpoint, manifest_path = directory / CHECKPOINT_DIR, directory / MANIFEST_FILE
+    new_checkpoint, new_manifest = checkpoint.with_name(CHECKPOINT_DIR + ".new"), manifest_path.with_name(MANIFEST_FILE + ".new")
+    old_checkpoint = checkpoint.with_name(CHECKPOINT_DIR + ".old")
+    for leftover in (new_checkpoint, old_checkpoint):  # From a save that was killed.
+        shutil.rmtree(leftover, ignore_errors=True)
     manifest = {**manifest, "params_sha256": params_sha256(executor_params)}
     params = jax.tree_util.tree_map(np.asarray, executor_params)
     with ocp.StandardCheckpointer() as checkpointer:
-        checkpointer.save(directory / CHECKPOINT_DIR, params, force=True)
-    (directory / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
+        checkpointer.save(new_checkpoint, params)
+    new_manifest.write_text(json.dumps(manifest, indent=2) + "\n")
+    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        if checkpoint.exists():
+            checkpoint.rename(old_checkpoint)
+        new_checkpoint.rename(checkpoint)
+        new_manifest.replace(manifest_path)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
+    shutil.rmtree(old_checkpoint, ignore_errors=True)
     return manifest
 
 
