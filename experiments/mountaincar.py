@@ -451,11 +451,13 @@ def write_report(args: Report) -> None:
     if unmeasured:
         lines += [f"Not measured in this store: {', '.join(TABLES[name][0].split(':')[0] for name in unmeasured)}.", ""]
     every_seed = np.concatenate(list(seeds.values()))
+    solved_scores, unsolved_scores = every_seed[every_seed > 0], every_seed[every_seed <= 0]
+    median = lambda scores: f"{np.median(scores):+.1f}" if scores.size else "none (no such seed)"  # noqa: E731
     lines += ["## Is it the planning? Probabilities of improvement, 10 bins", "",
               "'Solved, row - against': the difference of the two rows' solved-seed rates, with Newcombe's hybrid score "
               f"interval (built from the two Wilson intervals). Read both columns: scores are bimodal (over all rows, the "
-              f"solved seeds' median is {np.median(every_seed[every_seed > 0]):+.1f}, the others' "
-              f"{np.median(every_seed[every_seed <= 0]):+.1f}), and P(row > against) weighs a pair of unsolved seeds, "
+              f"solved seeds' median is {median(solved_scores)}, the others' "
+              f"{median(unsolved_scores)}), and P(row > against) weighs a pair of unsolved seeds, "
               "one a fraction of a point above the other, as much as a solved seed against an unsolved one.", "",
               "| row | against | question | P(row > against) [95% CI] | solved, row - against [95% CI] |", "|---|---|---|---|---|"]
     for variant, against, question in PLANNING_COMPARISONS:

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import warnings
 
 import numpy as np
 import pytest
@@ -43,3 +44,14 @@ def test_measure_and_report_refuse_in_one_sentence_before_any_work(tmp_path, loa
         store.write_text(damaged)
         with pytest.raises(SystemExit, match=f"^error: {store} does not read as this script's store of rows .*; restore it"):
             script.run_measure(script.Measure(seeds=1, eval_episodes=1, tables=("1",), results_dir=store.parent))
+
+
+def test_a_report_where_no_seed_is_solved_says_so(tmp_path, load_experiment):
+    script = load_experiment("mountaincar")
+    rows = {key: dataclasses.asdict(script.Row(-1.0, -1.0, [-1.5, -0.5], [-1.0, -1.0], [0, 0], 1.0, "cpu")) for key in ("ppo/10/1", "cnap_b/10/1")}
+    (tmp_path / "mountaincar_rows.json").write_text(json.dumps({"settings": {"seeds": 2, "eval_episodes": 1, "seed": 0}, "rows": rows}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy's warning for the median of no seed.
+        script.write_report(script.Report(results_dir=tmp_path))
+    report = (tmp_path / "mountaincar.md").read_text()
+    assert "the solved seeds' median is none (no such seed), the others' -1.0)" in report and "nan" not in report
