@@ -43,14 +43,15 @@ def _describe(holder: dict | None) -> str:
 def hold_run_folder(run_dir: Path) -> Iterator[None]:
     """Holds the exclusive lock of `run_dir` (created if missing) for the duration of the block.
 
-    A folder created here that holds nothing but the lock file at the end is removed, so that
-    a command refused before it wrote anything leaves no folder behind.
+    A folder created here that holds nothing but the lock file at the end is removed, with the
+    folders above it created here that are then empty, so that a command refused before it
+    wrote anything leaves no folder behind.
 
     Raises:
       RunLocked: another live process holds it.
     """
     run_dir = Path(run_dir)
-    created = not run_dir.exists()
+    created = [folder for folder in (run_dir.absolute(), *run_dir.absolute().parents) if not folder.exists()]  # The run folder first.
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / LOCK_FILE, "a+") as lock_file:
         try:
@@ -72,4 +73,13 @@ def hold_run_folder(run_dir: Path) -> Iterator[None]:
             lock_file.truncate(0)
             if created and run_dir.is_dir() and os.listdir(run_dir) == [LOCK_FILE]:
                 os.unlink(run_dir / LOCK_FILE)
-                os.rmdir(run_dir)
+                _remove_empty_folders(created)
+
+
+def _remove_empty_folders(folders: list[Path]) -> None:
+    """Removes `folders` in their order, each one if it is empty, stopping at the first that is not."""
+    for folder in folders:
+        try:
+            os.rmdir(folder)
+        except OSError:  # Not empty (another process's run, or this one's compilation cache), or gone.
+            return
