@@ -6,6 +6,7 @@ slow (pytest tests/test_mujoco_envs.py -m slow).
 """
 
 import pathlib
+import warnings
 
 import jax
 import mujoco
@@ -20,10 +21,14 @@ BRAX_ENVS = ("halfcheetah", "humanoid", "humanoidstandup", "ant", "hopper", "wal
 
 
 def test_mujoco_warnings_become_python_warnings(tmp_path, monkeypatch):
-    """brax's half_cheetah.xml makes MuJoCo warn; nothing may be written to the cwd."""
+    """A MuJoCo warning writes nothing to the cwd; the one brax's half_cheetah.xml gives on every load is not shown."""
     monkeypatch.chdir(tmp_path)
+    model = '<mujoco><compiler settotalmass="1"/><worldbody><body><joint/><geom size="0.1"/></body></worldbody></mujoco>'
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="MuJoCo: ")
+        envs.make_env("halfcheetah", num_envs=1)  # Also installs the handler: cnap_jax.envs loads MuJoCo on first use.
     with pytest.warns(RuntimeWarning, match="MuJoCo: .*settotalmass"):
-        envs.make_env("halfcheetah", num_envs=1)
+        mujoco.MjModel.from_xml_string(model)
     assert list(tmp_path.iterdir()) == []
 
 

@@ -104,6 +104,8 @@ def brax_core(brax_name: str, solver_options: dict[str, Any] | None = None) -> E
         # brax warns on every load that it is unmaintained; cnap_jax only uses its env
         # definitions, on MJX, which is maintained.
         warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
+        # brax's half_cheetah.xml sets the deprecated `settotalmass`, which the user cannot change.
+        warnings.filterwarnings("ignore", message="MuJoCo: compiler attribute 'settotalmass' is deprecated", category=RuntimeWarning)
         env = brax_envs.get_environment(brax_name, backend="mjx")  # brax defaults to generalized
     if solver_options:
         env.sys = env.sys.tree_replace(solver_options)
