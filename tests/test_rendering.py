@@ -3,8 +3,10 @@
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -48,3 +50,13 @@ def test_frame_strips_label_each_frame_with_its_step_and_the_last_with_the_retur
     frames = [strip[:, i * 324 : i * 324 + 320] for i in range(8)]
     assert all(not np.array_equal(frames[i], frames[i + 1]) for i in range(7)), "the labels tell the frames apart"
     assert np.array_equal(frames[0][60:], still[0][60:]), "the label stays in the top corner"
+
+
+def test_a_video_is_written_without_jaxs_fork_warning(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")
+    jax.numpy.zeros(1).block_until_ready()  # JAX warns at a fork once its runtime's threads are up.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rendering.write_video(np.zeros((4, 16, 16, 3), np.uint8), tmp_path / "video.mp4", fps=4)
+    assert not [warning for warning in caught if "os.fork()" in str(warning.message)]
+    assert (tmp_path / "video.mp4").stat().st_size > 0

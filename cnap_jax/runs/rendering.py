@@ -150,7 +150,11 @@ def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
         raise RenderingUnavailable(
             f"writing an MP4 needs imageio and imageio-ffmpeg ({error}): pip install imageio imageio-ffmpeg"
         ) from error
-    imageio.mimwrite(path, list(frames), fps=fps, codec="libx264", quality=7)
+    with warnings.catch_warnings():
+        # imageio-ffmpeg starts ffmpeg with a preexec_fn, so the child is forked and JAX warns of
+        # a deadlock; the child only execs ffmpeg and never reaches JAX's threads.
+        warnings.filterwarnings("ignore", message=r"os\.fork\(\) was called", category=RuntimeWarning)
+        imageio.mimwrite(path, list(frames), fps=fps, codec="libx264", quality=7)
 
 
 def labelled(frame: np.ndarray, text: str) -> np.ndarray:
