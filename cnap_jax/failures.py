@@ -138,6 +138,29 @@ def write_atomically(path: Path, text: str) -> None:
     os.replace(temporary, path)
 
 
+@contextlib.contextmanager
+def signals_held_back() -> Iterator[None]:
+    """Holds back Ctrl-C and SIGTERM during the block, then delivers the first that came, so that the block is never cut short.
+
+    Python handlers, not a signal mask: another thread (JAX's, orbax's) would take a signal that
+    the main thread masked, and Python would run its handler in the main thread all the same.
+    Only the main thread can set handlers; elsewhere the block runs as it is.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    received: list[int] = []
+    numbers = [number for number in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(number) is not None]  # None: set outside Python.
+    previous = {number: signal.signal(number, lambda number, frame: received.append(number)) for number in numbers}
+    try:
+        yield
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+        if received:
+            signal.raise_signal(received[0])
+
+
 def describe(error: BaseException) -> str | None:
     """One sentence for an expected failure; None for an unexpected one, whose traceback should be seen."""
     if isinstance(error, WriteFailed):

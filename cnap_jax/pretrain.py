@@ -26,7 +26,7 @@ import tyro
 from cnap_jax.config import ConfigError
 from cnap_jax.failures import check_writable_folder, exit_process, quiet_library_noise, report
 from cnap_jax.gnn_executor.imitation import HELD_OUT_KEY, PretrainConfig, evaluate, held_out_graphs, summarize, train
-from cnap_jax.gnn_executor.processor import ExecutorLoadError, restore_executor, save_executor
+from cnap_jax.gnn_executor.processor import MANIFEST_FILE, ExecutorLoadError, restore_executor, save_executor
 
 
 def main(config: PretrainConfig) -> dict:
@@ -87,6 +87,14 @@ class PretrainArgs:
     """Replace a readable executor already in the output folder (the runs trained with it would then be refused by --resume and evaluate); without it, such a folder is refused before training."""
 
 
+def _manifest_text(directory: Path) -> str | None:
+    """The text of the executor manifest in `directory`, None if it has none; save_executor writes it last."""
+    try:
+        return (directory / MANIFEST_FILE).read_text()
+    except (OSError, ValueError):  # No such file, or none that reads as text.
+        return None
+
+
 class Terminated(Exception):
     """SIGTERM arrived: the pretraining ends as Ctrl-C ends it, with its sentence."""
 
@@ -105,6 +113,7 @@ def command(argv: list[str] | None = None) -> int:
     config = args.config
     in_main_thread = threading.current_thread() is threading.main_thread()  # Only it may set signal handlers.
     previous_handler = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
+    manifest_before = _manifest_text(config.out_dir)
     with quiet_library_noise():
         try:
             check_writable_folder(config.out_dir)
@@ -115,12 +124,15 @@ def command(argv: list[str] | None = None) -> int:
         except ConfigError as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
-        except KeyboardInterrupt:
-            print(f"interrupted; no executor was saved to {config.out_dir}.", file=sys.stderr)
-            return 128 + signal.SIGINT
-        except Terminated:
-            print(f"stopped by SIGTERM; no executor was saved to {config.out_dir}.", file=sys.stderr)
-            return 128 + signal.SIGTERM
+        except (KeyboardInterrupt, Terminated) as stop:
+            # A signal held back by save_executor's renames arrives once the new executor is in place.
+            stopped = "interrupted" if isinstance(stop, KeyboardInterrupt) else "stopped by SIGTERM"
+            if _manifest_text(config.out_dir) != manifest_before:
+                print(f"{stopped} after the executor was saved to {config.out_dir}.", file=sys.stderr)
+            else:
+                kept = " (the executor there is unchanged)" if manifest_before is not None else ""
+                print(f"{stopped}; no executor was saved to {config.out_dir}{kept}.", file=sys.stderr)
+            return 128 + (signal.SIGINT if isinstance(stop, KeyboardInterrupt) else signal.SIGTERM)
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             return report(error, debug=False)
         finally:

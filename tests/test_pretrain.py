@@ -13,7 +13,7 @@ import pytest
 
 from cnap_jax.config import ConfigError
 from cnap_jax.gnn_executor.imitation import PretrainConfig, evaluate, held_out_graphs, summarize
-from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, load_executor, restore_executor
+from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, init_executor, load_executor, restore_executor, save_executor
 from cnap_jax.gnn_executor.value_iteration import value_iteration
 from cnap_jax.pretrain import command, main
 
@@ -138,3 +138,22 @@ def test_sigterm_ends_the_pretraining_in_one_sentence(tmp_path, monkeypatch, cap
     assert command(["--out", str(tmp_path / "executor")]) == 143
     assert capsys.readouterr().err == f"stopped by SIGTERM; no executor was saved to {tmp_path / 'executor'}.\n"
     assert signal.getsignal(signal.SIGTERM) is previous_handler
+
+
+@pytest.mark.parametrize("when", ["before-the-save", "after-the-save"])
+def test_ctrl_c_says_whether_the_executor_was_saved(tmp_path, monkeypatch, capsys, when):
+    out = tmp_path / "executor"
+    save_executor(out, init_executor(jax.random.key(0), 8), {"hidden": 8, "version": "old"})
+
+    def interrupted(config):
+        if when == "after-the-save":  # As a Ctrl-C held back by the save's renames arrives.
+            save_executor(config.out_dir, init_executor(jax.random.key(1), 8), {"hidden": 8, "version": "new"})
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("cnap_jax.pretrain.main", interrupted)
+    assert command(["--out", str(out), "--replace"]) == 130
+    if when == "after-the-save":
+        assert capsys.readouterr().err == f"interrupted after the executor was saved to {out}.\n"
+    else:
+        assert capsys.readouterr().err == f"interrupted; no executor was saved to {out} (the executor there is unchanged).\n"
+    assert restore_executor(out.name, out.parent)[1]["version"] == ("new" if when == "after-the-save" else "old")

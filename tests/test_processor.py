@@ -1,6 +1,9 @@
 """The processor's two aggregation paths, the executor, and executor files."""
 
 import json
+import os
+import signal
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -155,6 +158,25 @@ def test_a_save_stopped_midway_keeps_the_old_executor(tmp_path, monkeypatch):
     assert manifest["version"] == "new"
     jax.tree_util.tree_map(np.testing.assert_array_equal, restored, new)
     assert sorted(path.name for path in (tmp_path / "mine").iterdir()) == ["checkpoint", "manifest.json"]
+
+
+def test_a_ctrl_c_during_the_renames_arrives_once_the_new_executor_is_in_place(tmp_path, monkeypatch):
+    save_executor(tmp_path / "mine", init_executor(jax.random.key(12), HIDDEN), {"hidden": HIDDEN, "version": "old"})
+    real_rename = Path.rename
+
+    def rename_under_ctrl_c(path, target):
+        if Path(target).name == "checkpoint":  # The new checkpoint moving into place.
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_rename(path, target)
+
+    monkeypatch.setattr(Path, "rename", rename_under_ctrl_c)
+    previous_handler = signal.signal(signal.SIGINT, signal.default_int_handler)  # A child of pytest-xdist inherits it ignored.
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            save_executor(tmp_path / "mine", init_executor(jax.random.key(13), HIDDEN), {"hidden": HIDDEN, "version": "new"})
+    finally:
+        signal.signal(signal.SIGINT, previous_handler)
+    assert restore_executor("mine", root=tmp_path)[1]["version"] == "new"
 
 
 def test_a_corrupt_shipped_executor_is_rebuilt_where_it_is_read(tmp_path, monkeypatch):

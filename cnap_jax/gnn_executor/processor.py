@@ -61,7 +61,6 @@ import hashlib
 import importlib.resources
 import json
 import shutil
-import signal
 from pathlib import Path
 from typing import Any
 
@@ -73,6 +72,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from cnap_jax.executors import SHIPPED_EXECUTORS, pretrain_command
+from cnap_jax.failures import signals_held_back
 from cnap_jax.gnn_executor.graphs import MDPGraph, expected_successor, graph_from_dense
 
 MANIFEST_FILE = "manifest.json"
@@ -269,8 +269,8 @@ def save_executor(directory: Path, executor_params: Any, manifest: dict) -> dict
     """Writes an orbax checkpoint of the Executor's variables and a JSON manifest, replacing both at once.
 
     Both are written beside the old ones first and then renamed into place with
-    SIGINT and SIGTERM held back, so that a save stopped midway leaves the old
-    executor whole (only SIGKILL during the renames can part them).
+    Ctrl-C and SIGTERM held back (`signals_held_back`), so that a save stopped
+    midway leaves the old executor whole (only SIGKILL during the renames can part them).
 
     Args:
       directory: where to write ``checkpoint/`` and ``manifest.json`` (replaced).
@@ -292,14 +292,11 @@ def save_executor(directory: Path, executor_params: Any, manifest: dict) -> dict
     with ocp.StandardCheckpointer() as checkpointer:
         checkpointer.save(new_checkpoint, params)
     new_manifest.write_text(json.dumps(manifest, indent=2) + "\n")
-    previous_mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-    try:
+    with signals_held_back():
         if checkpoint.exists():
             checkpoint.rename(old_checkpoint)
         new_checkpoint.rename(checkpoint)
         new_manifest.replace(manifest_path)
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous_mask)
     shutil.rmtree(old_checkpoint, ignore_errors=True)
     return manifest
 
