@@ -41,7 +41,7 @@ import jax
 import tyro
 
 from cnap_jax.agents.samplers import SAMPLERS
-from cnap_jax.config import MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset
+from cnap_jax.config import ENVS, MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset, presets_env
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
 from cnap_jax.gnn_executor.processor import ExecutorLoadError
@@ -83,6 +83,8 @@ EXECUTOR_HELP = (
     + " or the folder of one; default: the preset's."
 )
 """--executor's help, from the registry of shipped executors."""
+ENV_HELP = f"Environment: {', '.join(ENVS)}, or one added by cnap_jax.envs.register_env (required unless --resume)."
+"""--env's help, from the list of shipped envs."""
 SAMPLER_HELP = "CNAP neighbour sampler: " + ", ".join(f"{name} ({spec.summary})" for name, spec in SAMPLERS.items()) + "."
 """--sampler's help, from the registry of samplers."""
 
@@ -116,8 +118,8 @@ def total_steps_rounding(ppo: PPOConfig) -> str | None:
 class TrainArgs:
     """Train a CNAP or PPO Baseline agent, evaluate it and save the run."""
 
-    env: str | None = None
-    """Environment: mountaincar, swimmer, halfcheetah, humanoid, humanoidstandup, ant, hopper, walker2d (required unless --resume)."""
+    env: Annotated[str | None, tyro.conf.arg(help=ENV_HELP)] = None
+    """Environment (its help is ENV_HELP)."""
     agent: str = "ppo"
     """Agent: ppo (the paper's PPO Baseline) or cnap."""
     preset: str = "paper"
@@ -307,7 +309,7 @@ def _print_header(trainer: Trainer, args: TrainArgs) -> None:
         + (f", {args.parallel} parallel" if num_devices > 1 else "")
         + (f" ({rounding})" if (rounding := total_steps_rounding(ppo)) else "")
     )
-    if config.env in MUJOCO_ENVS and ppo.num_envs == 1 and jax.default_backend() == "cpu":
+    if presets_env(config.env) in MUJOCO_ENVS and ppo.num_envs == 1 and jax.default_backend() == "cpu":
         print(
             f"note: {config.env} with one environment at a time (the paper's preset) is a long run on a CPU "
             f"({PAPER_HUMANOID_CPU_NOTE}); on a GPU, --preset fast trains {preset(config.env, 'fast').ppo.num_envs} environments at once."

@@ -18,6 +18,32 @@ TREE_PRECISIONS = ("default", "BF16_BF16_F32", "TF32_TF32_F32", "F32_F32_F32")
 """`agent.tree_precision`'s choices: the platform's default or one of `jax.lax.DotAlgorithmPreset`'s names."""
 MUJOCO_ENVS = ("swimmer", "halfcheetah", "humanoid", "humanoidstandup", "ant", "hopper", "walker2d")
 ENVS = ("mountaincar",) + MUJOCO_ENVS
+"""The shipped environments, whose builders are in `cnap_jax.envs`."""
+_ADDED_ENVS: dict[str, str] = {}
+"""Envs added in this process by `cnap_jax.envs.register_env`: name -> the shipped env whose presets it takes."""
+
+
+def env_names() -> tuple[str, ...]:
+    """The envs a configuration may name: `ENVS`, then those `cnap_jax.envs.register_env` added in this process."""
+    return ENVS + tuple(_ADDED_ENVS)
+
+
+def add_env_name(name: str, presets_like: str) -> None:
+    """Lets configurations name `name`, an env added by `cnap_jax.envs.register_env`, with the presets of `presets_like`."""
+    if presets_like not in ENVS:
+        raise ConfigError(f"presets_like must be one of {', '.join(ENVS)}; got {presets_like!r}.")
+    _ADDED_ENVS[name] = presets_like
+
+
+def presets_env(env: str) -> str:
+    """The shipped env whose presets `env` takes: itself, or the one it was added like."""
+    return _ADDED_ENVS.get(env, env)
+
+
+def unknown_env_sentence(env: str) -> str:
+    """The one sentence for a configuration naming an env that is neither shipped nor added."""
+    return (f"env must be one of {', '.join(env_names())}; got {env!r} (an env of your own is added in the process "
+            "that trains or reads it, with cnap_jax.envs.register_env).")
 
 
 class ConfigError(ValueError):
@@ -151,7 +177,7 @@ class TrainConfig:
     """One training run: environment, agent, PPO, normalization, seeds and evaluation."""
 
     env: str = "mountaincar"
-    """Environment name (see cnap_jax.envs.ENV_NAMES)."""
+    """Environment name: one of `env_names()` (the shipped `ENVS`, and any added by cnap_jax.envs.register_env)."""
     episode_length: int | None = None
     """Time limit in steps; None uses the environment's own (999 for mountaincar, 1000 for MuJoCo)."""
     agent: AgentConfig = AgentConfig()
@@ -183,13 +209,13 @@ def preset(env: str, name: str = "paper") -> TrainConfig:
     `authors` is `paper` changed wherever the authors' released code differs at the level of
     a config field (`authors_changes`).
     """
-    if env not in ENVS:
-        raise ConfigError(f"env must be one of {', '.join(ENVS)}; got {env!r}.")
+    if env not in env_names():
+        raise ConfigError(unknown_env_sentence(env))
     if name not in PRESETS:
         raise ConfigError(f"preset must be one of {', '.join(PRESETS)}; got {name!r}.")
     if name == "authors":
         return authors_changes(preset(env, "paper"))
-    if env == "mountaincar":
+    if presets_env(env) == "mountaincar":
         # CNAP on MountainCar expands all 10 actions and pre-trains its transition model on
         # 1000 random episodes, as the authors' code does.
         agent = AgentConfig(
@@ -234,7 +260,7 @@ def authors_changes(config: TrainConfig) -> TrainConfig:
     their executor pre-trained with sum aggregation but run with max (which we take for a bug).
     """
     agent = dataclasses.replace(config.agent, policy_head_init="pytorch")
-    if config.env == "mountaincar":
+    if presets_env(config.env) == "mountaincar":
         agent = dataclasses.replace(agent, transition_hidden_size=16, pretrain_minibatch_size=128)
     ppo = dataclasses.replace(config.ppo, learning_rate=1e-3, anneal_learning_rate=False, adam_eps=1e-8, gae_lambda=1.0)
     normalization = dataclasses.replace(config.normalization, observations=False, rewards=False)

@@ -84,6 +84,8 @@ def evaluate_run(args: EvaluateArgs) -> None:
     """Evaluates `args.run_dir` and prints its returns, then records what `args` asks for."""
     run = _load_run(args.run_dir)
     config = run.config
+    if args.video is not None or args.frames is not None:
+        rendering.check_drawable(config.env)  # Before the evaluation, which it would otherwise follow.
     mode = "sampled" if args.sampled else "greedy"
     print(f"{run.run_dir}: {config.env}, agent {config.agent.kind}, checkpoint {run.step} of {config.ppo.num_updates} updates")
     env = make_env(config.env, args.episodes, config.episode_length)

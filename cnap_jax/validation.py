@@ -1,8 +1,9 @@
 """`validate(config)`: the values of a `TrainConfig` checked before anything is compiled.
 
 A bad value stops with a `ConfigError` of one sentence naming the field, instead of a
-traceback from inside jax. The checks read the registries they check against: the samplers'
-(`agents.samplers.SAMPLERS`) and the shipped executors' (`cnap_jax.executors`). The two checks
+traceback from inside jax. The checks read the registries they check against: the envs'
+(`config.env_names`), the samplers' (`agents.samplers.SAMPLERS`) and the shipped executors'
+(`cnap_jax.executors`). The two checks
 that need the env's action size or the backend (expand-all's width, a tree precision the CPU
 lacks) are made where the agent is built, `agents.factory.make_agent`.
 """
@@ -15,7 +16,6 @@ from pathlib import Path
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import (
     AGENTS,
-    ENVS,
     PLANNING,
     POLICY_HEAD_INITS,
     TREE_PRECISIONS,
@@ -23,6 +23,8 @@ from cnap_jax.config import (
     ConfigError,
     PPOConfig,
     TrainConfig,
+    env_names,
+    unknown_env_sentence,
 )
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.processor import MANIFEST_FILE
@@ -34,7 +36,7 @@ Check = tuple[bool, str]
 def validate(config: TrainConfig) -> None:
     """Raises ConfigError naming the first invalid field."""
     checks = [
-        (config.env in ENVS, f"env must be one of {', '.join(ENVS)}; got {config.env!r}."),
+        (config.env in env_names(), unknown_env_sentence(config.env)),
         *_agent_choice_checks(config.agent, config.num_seeds),
         *_cnap_checks(config.agent),
         *_network_checks(config.agent),
@@ -54,8 +56,10 @@ def validate(config: TrainConfig) -> None:
 
 def _agent_choice_checks(agent: AgentConfig, num_seeds: int) -> list[Check]:
     """The agent, its executor and its samplers are known ones, and the seeds split evenly among the samplers."""
-    samplers = SAMPLERS
-    every_action = [name for name, spec in samplers.items() if spec.expands_every_action]
+    every_action = [name for name, spec in SAMPLERS.items() if spec.expands_every_action]
+    # The layers' names are parameter names of the one network that holds every lane's layers.
+    layer_names = [layer for name in agent.samplers if name in SAMPLERS for layer in SAMPLERS[name].layers(1, agent.num_bins)]
+    shared_layers = sorted({layer for layer in layer_names if layer_names.count(layer) > 1})
     return [
         (agent.kind in AGENTS, f"agent.kind must be one of {', '.join(AGENTS)}; got {agent.kind!r}."),
         (agent.num_bins >= 2, f"agent.num_bins must be at least 2; got {agent.num_bins}."),
@@ -66,14 +70,19 @@ def _agent_choice_checks(agent: AgentConfig, num_seeds: int) -> list[Check]:
             + (f"which holds no {MANIFEST_FILE}." if Path(agent.executor).exists() else
                "which does not exist."),
         ),
-        (agent.sampler in samplers, f"agent.sampler must be one of {', '.join(samplers)}; got {agent.sampler!r}."),
+        (agent.sampler in SAMPLERS, f"agent.sampler must be one of {', '.join(SAMPLERS)}; got {agent.sampler!r}."),
         (
-            all(name in samplers and name not in every_action for name in agent.lane_samplers),
+            all(name in SAMPLERS and name not in every_action for name in agent.lane_samplers),
             f"agent.lane_samplers must be samplers other than {', '.join(every_action)} (whose K differs); got {agent.lane_samplers}.",
         ),
         (
             len(set(agent.lane_samplers)) == len(agent.lane_samplers),
             f"agent.lane_samplers must not repeat a sampler; got {agent.lane_samplers}.",
+        ),
+        (
+            not shared_layers,
+            f"agent.lane_samplers {agent.lane_samplers} share the layers {', '.join(shared_layers)}; each sampler of "
+            "agents.samplers.SAMPLERS that trains in a lane beside another needs layer names of its own.",
         ),
         (
             not agent.lane_samplers or (len(agent.lane_samplers) >= 2 and agent.kind == "cnap"),

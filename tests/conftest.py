@@ -127,8 +127,9 @@ def few_bootstrap_replications(monkeypatch):
 
 @pytest.fixture
 def env_registry(monkeypatch):
-    """Lets a test change `cnap_jax.envs`' builders with `register_env`: they and the cores built so far are restored after it."""
-    from cnap_jax import envs
+    """Lets a test add envs and change builders with `register_env`: the builders, the cores built so far and the added names are restored after it."""
+    from cnap_jax import config, envs
 
     monkeypatch.setattr(envs, "_BUILDERS", dict(envs._BUILDERS))
     monkeypatch.setattr(envs, "_CORES", dict(envs._CORES))
+    monkeypatch.setattr(config, "_ADDED_ENVS", dict(config._ADDED_ENVS))

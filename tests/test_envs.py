@@ -13,6 +13,9 @@ import jax.numpy as jnp
 import pytest
 
 from cnap_jax import envs
+from cnap_jax.config import ConfigError, TrainConfig, preset
+from cnap_jax.runs.rendering import RenderingUnavailable, check_drawable
+from cnap_jax.validation import validate
 from env_checks import EXPECTED_SIZES, check_sizes_and_types
 
 
@@ -53,8 +56,40 @@ def test_shapes_dtypes_and_default_limit_by_tracing(name):
 def test_register_env_gives_a_name_another_builder(env_registry):
     envs.register_env("mountaincar", lambda: dataclasses.replace(envs.mountaincar_core(), default_episode_length=5))
     assert envs.make_env("mountaincar", num_envs=2).episode_length == 5
-    with pytest.raises(ValueError, match="Unknown environment 'cartpole'; valid names: mountaincar, swimmer"):
-        envs.register_env("cartpole", envs.mountaincar_core)
+    with pytest.raises(ValueError, match="'mountaincar' is a shipped env, whose presets are its own; drop presets_like."):
+        envs.register_env("mountaincar", envs.mountaincar_core, presets_like="humanoid")
+
+
+def point_core() -> envs.EnvCore:
+    """A point on a line that is paid to stay at 0: a pure-JAX env of one's own."""
+
+    def reset(key):
+        position = jax.random.uniform(key, (1,), minval=-1.0, maxval=1.0)
+        return position, position
+
+    def step(position, action):
+        position = position + 0.1 * action
+        return position, position, -jnp.abs(position[0]), jnp.abs(position[0]) > 2.0
+
+    return envs.EnvCore(reset, step, envs.Box([-1.0], [1.0]), default_episode_length=50)
+
+
+def test_an_env_of_ones_own_is_added_with_the_presets_of_a_shipped_one(env_registry):
+    with pytest.raises(ValueError, match="'point' is a new env: name the shipped env whose presets it takes"):
+        envs.register_env("point", point_core)
+    with pytest.raises(ConfigError, match=r"got 'point' \(an env of your own is added in the process that trains or reads it"):
+        validate(TrainConfig(env="point"))
+    envs.register_env("point", point_core, presets_like="mountaincar")
+    config = preset("point", "fast")
+    assert config.env == "point" and config.agent == preset("mountaincar", "fast").agent
+    validate(config)
+    env = envs.make_env("point", num_envs=3)
+    assert env.episode_length == 50
+    state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    state = jax.eval_shape(env.step, state, jax.ShapeDtypeStruct((3, 1), jnp.float32))
+    assert state.obs.shape == (3, 1)
+    with pytest.raises(RenderingUnavailable, match="frames and videos are drawn for the shipped envs .*; 'point' is not one of them"):
+        check_drawable("point")
 
 
 def test_every_env_of_a_name_shares_one_trace_of_its_physics(env_registry):

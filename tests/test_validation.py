@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import pytest
 
+from cnap_jax.agents import samplers
 from cnap_jax.agents.factory import make_agent
 from cnap_jax.config import ConfigError, preset
 from cnap_jax.validation import validate
@@ -75,6 +76,15 @@ def test_reduced_tree_precision_on_the_cpu_says_it_needs_a_gpu():
 def test_bad_sampler_lanes_are_refused(changes, message):
     with pytest.raises(ConfigError, match=message):
         validate(dataclasses.replace(cnap_config(**changes), num_seeds=2))
+
+
+def test_lane_samplers_that_share_a_layer_are_refused(monkeypatch):
+    learned = samplers.SAMPLERS["learned_sampling"]
+    # A sampler of one's own that reuses learned sampling's layer, and so its parameter name.
+    monkeypatch.setitem(samplers.SAMPLERS, "greedy_learned", dataclasses.replace(learned, summary="the top-K bins of learned logits"))
+    with pytest.raises(ConfigError, match=r"agent.lane_samplers \('learned_sampling', 'greedy_learned'\) share the layers sampler_logits; "):
+        validate(dataclasses.replace(cnap_config(lane_samplers=("learned_sampling", "greedy_learned")), num_seeds=2))
+    validate(dataclasses.replace(cnap_config(lane_samplers=("learned_sampling", "learned_gaussian")), num_seeds=2))
 
 
 def test_planning_ablations_need_the_cnap_agent():

@@ -15,8 +15,9 @@ Environments (`ENV_NAMES`):
   halfcheetah, humanoid, humanoidstandup, ant, hopper, walker2d: brax's envs, mjx backend.
   (The MuJoCo ones are in `mujoco_envs.py`, imported when one of them is first built: MuJoCo,
   MJX and brax take about a second to import, which MountainCar runs need not pay.)
-  `register_env` replaces the builder of one of them for the rest of the process, e.g. with
-  other MJX solver settings.
+  `register_env` adds an env of one's own for the rest of the process (a builder of its
+  `EnvCore`, and the shipped env whose presets it takes), or gives one of these another
+  builder, e.g. with other MJX solver settings.
 
 Typical use:
   env = make_env("hopper", num_envs=2048)
@@ -34,6 +35,7 @@ from typing import Any
 
 import jax
 
+from cnap_jax.config import add_env_name
 from cnap_jax.envs.core import Box, EnvCore
 from cnap_jax.envs.mountaincar import mountaincar_core
 from cnap_jax.envs.vector_env import EnvState, VectorEnv
@@ -76,28 +78,45 @@ _BUILDERS: dict[str, Callable[[], EnvCore]] = {
     "walker2d": _mujoco_builder("brax_core", "walker2d"),
 }
 ENV_NAMES: tuple[str, ...] = tuple(_BUILDERS)
+"""The shipped envs (`cnap_jax.config.ENVS`, which the configuration checks without importing jax)."""
 
 
 def _check_name(name: str) -> None:
     if name not in _BUILDERS:
-        raise ValueError(f"Unknown environment {name!r}; valid names: {', '.join(ENV_NAMES)}.")
+        raise ValueError(f"Unknown environment {name!r}; valid names: {', '.join(_BUILDERS)} (add one with register_env).")
 
 
-def register_env(name: str, build: Callable[[], EnvCore]) -> None:
+def register_env(name: str, build: Callable[[], EnvCore], presets_like: str | None = None) -> None:
     """Makes `make_env(name, ...)` build env `name`'s core with `build()` from now on, in this process.
 
-    For a variant of one of `ENV_NAMES`, such as a brax env with other MJX solver settings
-    (`benchmarks/solver_training.py`):
+    An env of one's own, here a pure-JAX `EnvCore` (see `core.py`), takes the presets of the
+    shipped env named by `presets_like` (bins, network sizes, PPO settings); configurations
+    may then name it, and `make_train` trains it:
+
+      register_env("point", point_core, presets_like="mountaincar")
+      config = preset("point")
+
+    A variant of one of `ENV_NAMES`, such as a brax env with other MJX solver settings
+    (`benchmarks/solver_training.py`), keeps its presets:
 
       register_env("halfcheetah", functools.partial(brax_core, "halfcheetah", {"opt.iterations": 4}))
 
-    Only the names of `ENV_NAMES` can be given another builder: the configuration validates env
-    names against its own list (`cnap_jax.config.ENVS`) without importing MuJoCo.
+    Frames and videos (`cnap_jax.evaluate --frames/--video`) are drawn for the shipped envs
+    only. A run of an added env is read back (`evaluate`, `load_policy`, `--resume`) in a
+    process that has registered it too.
 
     Raises:
-        ValueError: `name` is not one of `ENV_NAMES`.
+        ValueError: `name` is new and `presets_like` is not one of `ENV_NAMES`, or `name` is
+            one of them and `presets_like` is given (its presets are its own).
     """
-    _check_name(name)
+    if name in ENV_NAMES:
+        if presets_like is not None:
+            raise ValueError(f"{name!r} is a shipped env, whose presets are its own; drop presets_like.")
+    else:
+        if presets_like not in ENV_NAMES:
+            raise ValueError(f"{name!r} is a new env: name the shipped env whose presets it takes, presets_like= one of "
+                             f"{', '.join(ENV_NAMES)}.")
+        add_env_name(name, presets_like)
     _BUILDERS[name] = build
     _CORES.pop(name, None)
 
@@ -124,7 +143,7 @@ def make_env(name: str, num_envs: int, episode_length: int | None = None) -> Vec
     """Builds `num_envs` copies of environment `name` behind one batched interface.
 
     Args:
-        name: one of `ENV_NAMES`.
+        name: one of `ENV_NAMES`, or an env added by `register_env`.
         num_envs: B >= 1.
         episode_length: time limit in steps; None takes the reference limit (999 for
             mountaincar, as gymnasium's MountainCarContinuous-v0; 1000 for the MuJoCo envs).

@@ -25,6 +25,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from cnap_jax.config import ENVS
+
 GL_LIBRARIES = {"egl": "EGL", "osmesa": "OSMesa"}
 """MuJoCo's headless backends and the shared library each one loads."""
 
@@ -132,8 +134,19 @@ def mountaincar_frames(positions: np.ndarray, width: int, height: int) -> np.nda
     return np.stack(frames)
 
 
+def check_drawable(env_name: str) -> None:
+    """Raises RenderingUnavailable unless `env_name` is a shipped env, whose frames this module draws (an added one has none)."""
+    if env_name not in ENVS:
+        raise RenderingUnavailable(f"frames and videos are drawn for the shipped envs ({', '.join(ENVS)}); {env_name!r} is not one of them.")
+
+
 def episode_frames(env_name: str, inner_states: Any, width: int = 320, height: int = 240) -> np.ndarray:
-    """Frames `[L, height, width, 3]` of the inner env states `[L, ...]` of `episodes.record_episode`."""
+    """Frames `[L, height, width, 3]` of the inner env states `[L, ...]` of `episodes.record_episode`.
+
+    Raises:
+      RenderingUnavailable: `check_drawable` refuses `env_name`.
+    """
+    check_drawable(env_name)
     if env_name == "mountaincar":
         return mountaincar_frames(np.asarray(inner_states)[:, 0], width, height)
     # brax envs keep MuJoCo's state in State.pipeline_state; the swimmer's inner state is it.
