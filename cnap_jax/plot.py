@@ -3,8 +3,9 @@
 Each curve is the mean over seeds with a shaded band of one standard deviation, against
 environment steps, as in the paper's figures. Curves are labelled with the paper's agent
 names (PPO, CNAP-R, CNAP-B) unless `--labels` says otherwise; runs with the same label are
-pooled, so that seeds trained in separate runs form one curve. A sampler-lanes run
-(`--lane-samplers`) draws one curve per sampler, `LABEL sampler`.
+pooled, so that seeds trained in separate runs form one curve. Runs that a default label would
+pool must differ in their seeds alone (another env, sampler or number of bins needs `--labels`).
+A sampler-lanes run (`--lane-samplers`) draws one curve per sampler, `LABEL sampler`.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from cnap_jax.config import ConfigError
+from cnap_jax.config import ConfigError, TrainConfig
 from cnap_jax.failures import check_writable_file
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.runs.folder import RunFolder, read_run_file
@@ -50,11 +51,13 @@ def curves_from_runs(
     Raises:
       ValueError: no run folder is given, a run's config.json or metrics.csv does not read
         (the message names the file), a run lacks the metric, `labels` does not match
-        `run_dirs`, or runs with one label were trained for different numbers of steps.
+        `run_dirs`, runs with one label were trained for different numbers of steps, or
+        runs with one default label differ in more than their seeds.
     """
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"give one label per run folder: {len(labels)} labels for {len(run_dirs)} folders.")
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    settings_by_label: dict[str, tuple[Path, dict]] = {}
     envs: list[str] = []
     if not run_dirs:
         raise ValueError("give at least one run folder.")
@@ -66,7 +69,16 @@ def curves_from_runs(
             raise ValueError(f"{run_dir}/{folder.metrics_path.name} holds no logged update yet.")
         if metric not in metrics:
             raise ValueError(f"{run_dir}/{folder.metrics_path.name} has no column {metric!r}.")
-        label = labels[index] if labels is not None else paper_label(config.agent.kind, config.agent.executor)
+        if labels is not None:
+            label = labels[index]
+        else:
+            label = paper_label(config.agent.kind, config.agent.executor)
+            first_dir, first_settings = settings_by_label.setdefault(label, (Path(run_dir), _settings_beside_seeds(config)))
+            if differing := sorted(key for key, value in _settings_beside_seeds(config).items() if first_settings.get(key) != value):
+                raise ValueError(
+                    f"{first_dir} and {run_dir} would be pooled as {label!r} but differ in {', '.join(differing[:3])}"
+                    + (" and more" if len(differing) > 3 else "") + "; label them apart with --labels."
+                )
         run_curves = curves_by_sampler(label, metrics["train/env_steps"][0], metrics[metric], config.seeds_by_sampler())
         for curve_label, (steps, values) in run_curves.items():
             if curve_label in curves:
@@ -80,6 +92,23 @@ def curves_from_runs(
         if config.env not in envs:
             envs.append(config.env)
     return curves, envs
+
+
+def _settings_beside_seeds(config: TrainConfig) -> dict[str, object]:
+    """A run's settings as flat `field.subfield -> value`, but for its seeds and evaluation (runs that differ only there pool)."""
+    settings = {}
+
+    def flatten(prefix: str, value: object) -> None:
+        if isinstance(value, dict):
+            for key, item in value.items():
+                flatten(f"{prefix}{key}.", item)
+        else:
+            settings[prefix[:-1]] = value
+
+    flatten("", dataclasses.asdict(config))
+    for name in ("seed", "num_seeds", "eval_episodes"):
+        settings.pop(name)
+    return settings
 
 
 def main(argv: list[str] | None = None) -> int:

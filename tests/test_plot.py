@@ -1,5 +1,6 @@
 """`python -m cnap_jax.plot`: runs on one figure, seeds pooled, lanes runs split by sampler, refusals in one sentence."""
 
+import dataclasses
 import shutil
 
 import matplotlib.image
@@ -41,6 +42,26 @@ def test_curves_pool_seeds_and_refuse_mismatched_runs(reference_run, tmp_path, c
     assert "differ in their environment steps" in capsys.readouterr().err
     assert plot.main([str(run_dir), "--labels", "a", "b"]) == 2
     assert "one label per run folder" in capsys.readouterr().err
+
+
+def test_a_default_label_pools_runs_that_differ_in_their_seeds_alone(tmp_path, capsys):
+    base = TrainConfig(env="humanoid", agent=AgentConfig(kind="cnap", sampler="manual_gaussian"), num_seeds=2)
+    runs = {
+        "seeds_0_1": base,
+        "seeds_2_3": dataclasses.replace(base, seed=2, eval_episodes=5),
+        "uniform": dataclasses.replace(base, agent=AgentConfig(kind="cnap", sampler="uniform")),
+        "halfcheetah": dataclasses.replace(base, env="halfcheetah", agent=AgentConfig(kind="cnap", sampler="uniform", num_bins=5)),
+    }
+    for name, config in runs.items():
+        write_run(tmp_path / name, config, {})
+    curves, _ = plot.curves_from_runs([tmp_path / "seeds_0_1", tmp_path / "seeds_2_3"])
+    assert curves["CNAP-R"][1].shape == (4, 2)
+    assert plot.main([str(tmp_path / "seeds_0_1"), str(tmp_path / "uniform"), "--out", str(tmp_path / "x.png")]) == 2
+    assert capsys.readouterr().err == (f"error: {tmp_path / 'seeds_0_1'} and {tmp_path / 'uniform'} would be pooled as 'CNAP-R' but "
+                                       "differ in agent.sampler; label them apart with --labels.\n")
+    assert plot.main([str(tmp_path / "uniform"), str(tmp_path / "halfcheetah"), "--out", str(tmp_path / "x.png")]) == 2
+    assert "differ in agent.num_bins, env; label them apart" in capsys.readouterr().err
+    assert plot.main([str(tmp_path / "seeds_0_1"), str(tmp_path / "uniform"), "--labels", "CNAP", "CNAP", "--out", str(tmp_path / "x.png")]) == 0
 
 
 def test_a_lanes_run_draws_one_curve_per_sampler(tmp_path):

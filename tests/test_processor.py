@@ -199,11 +199,15 @@ def test_missing_or_corrupt_executor_says_how_to_rebuild(tmp_path):
     with pytest.raises(ExecutorLoadError, match="checksum.*" + rebuild_other):
         load_executor("tampered", root=tmp_path)
 
-    save_executor(tmp_path / "garbled", params, {"hidden": HIDDEN})
+    save_executor(tmp_path / "garbled", params, {"hidden": HIDDEN, "command": "python -m cnap_jax.pretrain --graph binary --hidden 8 --out x"})
     for path in (tmp_path / "garbled" / "checkpoint").rglob("*"):
         if path.is_file():
             path.write_bytes(b"not a checkpoint")
-    with pytest.raises(ExecutorLoadError, match="missing or corrupt"):
+    rebuild_recorded = rf"`python -m cnap_jax\.pretrain --graph binary --hidden 8 --out x --out {tmp_path / 'garbled'}`\.$"
+    with pytest.raises(ExecutorLoadError, match="missing or corrupt.*" + rebuild_recorded):
+        load_executor("garbled", root=tmp_path)
+    (tmp_path / "garbled" / "manifest.json").write_text("[]")
+    with pytest.raises(ExecutorLoadError, match="missing or corrupt.*" + rebuild_other):
         load_executor("garbled", root=tmp_path)
 
 

@@ -43,8 +43,8 @@ def test_config_accepts_every_registered_sampler(name):
 
 
 def test_config_refuses_another_sampler_naming_the_registered_ones():
-    with pytest.raises(ConfigError, match=f"^agent.sampler must be one of {', '.join(SAMPLERS)}; got 'greedy'"):
-        validate(cnap_config(sampler="greedy"))
+    with pytest.raises(ConfigError, match=f"^agent.sampler must be one of {', '.join(SAMPLERS)}; got 'no_such_sampler'"):
+        validate(cnap_config(sampler="no_such_sampler"))
 
 
 def test_sampler_lanes_refuse_a_sampler_that_expands_every_action():

@@ -316,11 +316,18 @@ def restore_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
       ExecutorLoadError: the files are missing, unreadable or fail their checksum.
     """
     directory = (default_executor_root() if root is None else Path(root)).absolute() / name
-    if name in SHIPPED_EXECUTORS:
-        rebuild = pretrain_command(name)
-    else:
-        rebuild = f"python -m cnap_jax.pretrain --graph {'|'.join(SHIPPED_EXECUTORS)}"
-    rebuild += f" --out {directory}"  # Without it the command writes to ./executors, not where this one is read from.
+    manifest: Any = None  # What manifest.json holds, once read.
+
+    def rebuild() -> str:
+        """The command that rebuilds it where it is read from: the shipped one's, the one its manifest records, or a template."""
+        if name in SHIPPED_EXECUTORS:
+            command = pretrain_command(name)
+        elif isinstance(manifest, dict) and isinstance(manifest.get("command"), str):
+            command = manifest["command"]
+        else:
+            command = f"python -m cnap_jax.pretrain --graph {'|'.join(SHIPPED_EXECUTORS)}"
+        return f"{command} --out {directory}"  # Last, so that it wins over an --out of the recorded command.
+
     try:
         manifest = json.loads((directory / MANIFEST_FILE).read_text())
         hidden = manifest["hidden"]
@@ -330,12 +337,12 @@ def restore_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
     except Exception as error:  # noqa: BLE001 - every failure means the same: rebuild.
         raise ExecutorLoadError(
             f"The pretrained executor {name!r} in {directory} is missing or corrupt "
-            f"({type(error).__name__}: {error}); rebuild it with `{rebuild}`."
+            f"({type(error).__name__}: {error}); rebuild it with `{rebuild()}`."
         ) from error
     if params_sha256(params) != manifest.get("params_sha256"):
         raise ExecutorLoadError(
             f"The pretrained executor {name!r} in {directory} does not match the checksum "
-            f"in its manifest; rebuild it with `{rebuild}`."
+            f"in its manifest; rebuild it with `{rebuild()}`."
         )
     return params, manifest
 
