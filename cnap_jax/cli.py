@@ -30,10 +30,10 @@ import dataclasses
 import hashlib
 import importlib.util
 import json
+import os
 import signal
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated
 
@@ -242,7 +242,7 @@ def new_run_dir(args: TrainArgs) -> Path:
     """
     config = config_from_args(args)
     name = args.name or f"{config.env}-{config.agent.kind}-{time.strftime('%Y%m%d-%H%M%S')}"
-    return (args.out / name).absolute()
+    return Path(os.path.abspath(args.out / name))  # Without `..`, which mkdir would resolve by making the folder before it.
 
 
 def prepare_new_run(args: TrainArgs, run_dir: Path | None = None) -> tuple[Trainer, Path, CheckpointSettings]:
@@ -316,27 +316,6 @@ def _print_header(trainer: Trainer, args: TrainArgs) -> None:
         )
 
 
-@contextlib.contextmanager
-def run_compilation_cache(args: TrainArgs, run_dir: Path) -> Iterator[None]:
-    """Keeps the block's programs in the jax_cache folder beside `run_dir` (unless --no-compilation-cache, or a cache is set already).
-
-    A cache folder made here that the block leaves empty (a run refused by the agent's checks
-    after JAX made it, say) is removed, so that a refused command leaves no folder behind.
-    """
-    if not args.compilation_cache:
-        yield
-        return
-    folder = run_dir.absolute().parent / COMPILATION_CACHE_FOLDER
-    existed = folder.exists()
-    made_here = use_compilation_cache(folder) == str(folder) and not existed
-    try:
-        yield
-    finally:
-        if made_here and is_writer():
-            with contextlib.suppress(OSError):  # Not empty: it keeps the programs of this run.
-                folder.rmdir()
-
-
 def _train_locked(args: TrainArgs, run_dir: Path) -> int:
     """Prepares, trains and evaluates the run in `run_dir`, whose lock this process holds; returns the exit code.
 
@@ -344,6 +323,8 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
     say) is removed, so that its name can be used again with other settings. A second Ctrl-C is
     no failure of the settings: it keeps checkpoint 0, which holds CNAP's transition pre-training.
     """
+    if args.compilation_cache:
+        use_compilation_cache(run_dir.parent / COMPILATION_CACHE_FOLDER)
     resume = None
     if args.resume is not None:
         trainer, run_dir, settings, resume = prepare_resume(args)
@@ -474,7 +455,6 @@ def main(argv: list[str] | None = None) -> int:
                 with failing_together("to lock the run folder"):
                     if is_writer():  # The processes of a multi-host run share the folder: the first holds it for all.
                         held.enter_context(RunFolder(run_dir).lock())
-                held.enter_context(run_compilation_cache(args, run_dir))
                 return _train_locked(args, run_dir)
         except (ConfigError, CheckpointError, MetricsLogDamaged, RunLocked, ExecutorLoadError, OtherProcessFailed) as error:
             print(f"error: {error}", file=sys.stderr)

@@ -29,9 +29,7 @@ def env_names() -> tuple[str, ...]:
 
 
 def add_env_name(name: str, presets_like: str) -> None:
-    """Lets configurations name `name`, an env added by `cnap_jax.envs.register_env`, with the presets of `presets_like`."""
-    if presets_like not in ENVS:
-        raise ConfigError(f"presets_like must be one of {', '.join(ENVS)}; got {presets_like!r}.")
+    """Lets configurations name `name`, an env added by `cnap_jax.envs.register_env` (which checks both), with the presets of `presets_like`."""
     _ADDED_ENVS[name] = presets_like
 
 

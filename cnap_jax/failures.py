@@ -150,7 +150,8 @@ def signals_held_back() -> Iterator[None]:
         yield
         return
     received: list[int] = []
-    numbers = [number for number in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(number) is not None]  # None: set outside Python.
+    # SIGINT last: once its own handler is back, a Ctrl-C raises at once, and nothing is left to put back. None: set outside Python.
+    numbers = [number for number in (signal.SIGTERM, signal.SIGINT) if signal.getsignal(number) is not None]
     previous = {number: signal.signal(number, lambda number, frame: received.append(number)) for number in numbers}
     try:
         yield

@@ -4,7 +4,8 @@ Each curve is the mean over seeds with a shaded band of one standard deviation, 
 environment steps, as in the paper's figures. Curves are labelled with the paper's agent
 names (PPO, CNAP-R, CNAP-B) unless `--labels` says otherwise; runs with the same label are
 pooled, so that seeds trained in separate runs form one curve. Runs that a default label would
-pool must differ in their seeds alone (another env, sampler or number of bins needs `--labels`).
+pool must differ in their seeds alone, and have base seeds of their own (another env, sampler or
+number of bins needs `--labels`).
 A sampler-lanes run (`--lane-samplers`) draws one curve per sampler, `LABEL sampler`.
 """
 
@@ -51,16 +52,20 @@ def curves_from_runs(
     Raises:
       ValueError: no run folder is given, a run's config.json or metrics.csv does not read
         (the message names the file), a run lacks the metric, `labels` does not match
-        `run_dirs`, runs with one label were trained for different numbers of steps, or
-        runs with one default label differ in more than their seeds.
+        `run_dirs`, a folder is given twice, runs with one label were trained for different
+        numbers of steps, or runs with one default label differ in more than their seeds or
+        share a base seed.
     """
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"give one label per run folder: {len(labels)} labels for {len(run_dirs)} folders.")
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     settings_by_label: dict[str, tuple[Path, dict]] = {}
+    base_seeds: dict[str, set[int]] = {}
     envs: list[str] = []
     if not run_dirs:
         raise ValueError("give at least one run folder.")
+    if len({Path(run_dir).resolve() for run_dir in run_dirs}) < len(run_dirs):
+        raise ValueError("a run folder is given twice; its seeds would count twice.")
     for index, run_dir in enumerate(run_dirs):
         folder = RunFolder(Path(run_dir))
         config = read_run_file(folder.config_path, folder.read_config)
@@ -79,6 +84,10 @@ def curves_from_runs(
                     f"{first_dir} and {run_dir} would be pooled as {label!r} but differ in {', '.join(differing[:3])}"
                     + (" and more" if len(differing) > 3 else "") + "; label them apart with --labels."
                 )
+            if config.seed in (seeds := base_seeds.setdefault(label, set())):
+                raise ValueError(f"{run_dir} and another run pooled as {label!r} share the base seed {config.seed}, so they "
+                                 "trained the same seeds; pool runs of other --seed values, or label them apart with --labels.")
+            seeds.add(config.seed)
         run_curves = curves_by_sampler(label, metrics["train/env_steps"][0], metrics[metric], config.seeds_by_sampler())
         for curve_label, (steps, values) in run_curves.items():
             if curve_label in curves:

@@ -58,14 +58,29 @@ def main(config: PretrainConfig) -> dict:
         "jax_version": jax.__version__,
         "flax_version": flax.__version__,
         "python_version": platform.python_version(),
-        "command": shlex.join(["python", "-m", "cnap_jax.pretrain", *sys.argv[1:]]),
+        "command": pretrain_command_of(config),
     }
     manifest = save_executor(config.out_dir, params, manifest)
     wall_seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - start_cpu
     print(f"held-out metrics ({manifest['held_out']['graphs']}): {json.dumps(metrics)}")
-    print(f"wrote {config.out_dir}; train with it: python -m cnap_jax.train --agent cnap --executor {config.out_dir}")
+    # Absolute: a relative --out could read as a shipped executor's name, or from another folder.
+    print(f"wrote {config.out_dir}; train with it: python -m cnap_jax.train --agent cnap --executor {config.out_dir.absolute()}")
     print(f"pretraining wall time: {wall_seconds:.1f} s (training {train_seconds:.1f} s; CPU time {cpu_seconds:.1f} s)")
     return manifest
+
+
+def pretrain_command_of(config: PretrainConfig) -> str:
+    """The `python -m cnap_jax.pretrain` command that trains `config`: --graph, then the flags of the fields away from their defaults, --out aside.
+
+    Built from the settings, not from `sys.argv`, so that a pretraining started from Python records it too.
+    """
+    defaults = PretrainConfig()
+    flags = ["--graph", config.graph] + [
+        part for field in dataclasses.fields(config)
+        if field.name not in ("graph", "out") and getattr(config, field.name) != getattr(defaults, field.name)
+        for part in (f"--{field.name.replace('_', '-')}", str(getattr(config, field.name)))
+    ]
+    return shlex.join(["python", "-m", "cnap_jax.pretrain", *flags])
 
 
 def holds_executor(directory: Path) -> bool:

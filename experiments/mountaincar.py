@@ -376,6 +376,11 @@ def authors_reading(row: Row) -> np.ndarray:
     return np.nanmax(np.asarray(row.training_rollout_means), axis=1)
 
 
+def median(scores: np.ndarray) -> str:
+    """The median of `scores`, signed, or 'none (no such seed)' where there is none."""
+    return f"{np.median(scores):+.1f}" if scores.size else "none (no such seed)"
+
+
 def write_report(args: Report) -> None:
     """`mountaincar.md` and `mountaincar_per_seed.csv` from the store; unmeasured rows say so."""
     from cnap_jax import stats  # Here only: the measuring machine need not have rliable.
@@ -452,7 +457,6 @@ def write_report(args: Report) -> None:
         lines += [f"Not measured in this store: {', '.join(TABLES[name][0].split(':')[0] for name in unmeasured)}.", ""]
     every_seed = np.concatenate(list(seeds.values()))
     solved_scores, unsolved_scores = every_seed[every_seed > 0], every_seed[every_seed <= 0]
-    median = lambda scores: f"{np.median(scores):+.1f}" if scores.size else "none (no such seed)"  # noqa: E731
     lines += ["## Is it the planning? Probabilities of improvement, 10 bins", "",
               "'Solved, row - against': the difference of the two rows' solved-seed rates, with Newcombe's hybrid score "
               f"interval (built from the two Wilson intervals). Read both columns: scores are bimodal (over all rows, the "

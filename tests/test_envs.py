@@ -79,7 +79,11 @@ def test_an_env_of_ones_own_is_added_with_the_presets_of_a_shipped_one(env_regis
         envs.register_env("point", point_core)
     with pytest.raises(ConfigError, match=r"got 'point' \(an env of your own is added in the process that trains or reads it"):
         validate(TrainConfig(env="point"))
+    with pytest.raises(ValueError, match="an env's name is a word of letters, digits"):
+        envs.register_env("my/point", point_core, presets_like="mountaincar")
+    envs.register_env("point", point_core, presets_like="humanoid")
     envs.register_env("point", point_core, presets_like="mountaincar")
+    envs.register_env("point", point_core)  # Another builder; the presets stay.
     config = preset("point", "fast")
     assert config.env == "point" and config.agent == preset("mountaincar", "fast").agent
     validate(config)

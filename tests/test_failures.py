@@ -100,16 +100,19 @@ def test_bad_paths_and_settings_stop_with_one_sentence(tmp_path, capsys, argumen
     assert sorted(path.name for path in tmp_path.rglob("*")) == ["file", "not_a_run"], "a refused command leaves no file or folder"
 
 
-def test_a_run_refused_by_the_agents_checks_leaves_no_folder_it_made(tmp_path, capsys, monkeypatch):
-    def cache_that_jax_makes(folder):  # JAX makes the folder when its cache starts, before any program is kept.
-        folder.mkdir(parents=True)
-        return str(folder)
-
-    monkeypatch.setattr(cli, "use_compilation_cache", cache_that_jax_makes)
+def test_a_run_refused_or_interrupted_before_its_first_checkpoint_leaves_no_folder_it_made(tmp_path, capsys, monkeypatch):
     out = tmp_path / "new" / "runs"
     assert cli.main([*TINY_ARGS, "--agent", "cnap", "--sampler", "expand_all", "--bins", "1100", "--out", str(out)]) == 2
     assert capsys.readouterr().err.startswith("error: agent.sampler expand_all would expand N^D = 1100^1 = 1100 actions per node")
-    assert list(tmp_path.iterdir()) == [], "neither --out, the folders above it nor its jax_cache stay"
+    assert list(tmp_path.iterdir()) == [], "neither --out nor the folders above it stay"
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "train_run", interrupted)
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path / "new" / ".." / "other" / "runs")]) == 130
+    assert problem_lines(capsys.readouterr().err) == []
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_corrupt_executor_folder_is_one_sentence_and_leaves_no_run(tmp_path, capsys):

@@ -20,10 +20,11 @@ from env_checks import check_sizes_and_types, run_and_check_bookkeeping, tiny_ji
 BRAX_ENVS = ("halfcheetah", "humanoid", "humanoidstandup", "ant", "hopper", "walker2d")
 
 
-def test_mujoco_warnings_become_python_warnings(tmp_path, monkeypatch):
+def test_mujoco_warnings_become_python_warnings(tmp_path, monkeypatch, env_registry):
     """A MuJoCo warning writes nothing to the cwd; the one brax's half_cheetah.xml gives on every load is not shown."""
     monkeypatch.chdir(tmp_path)
     model = '<mujoco><compiler settotalmass="1"/><worldbody><body><joint/><geom size="0.1"/></body></worldbody></mujoco>'
+    envs._CORES.pop("halfcheetah", None)  # Built anew, so that its model is loaded here.
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message="MuJoCo: ")
         envs.make_env("halfcheetah", num_envs=1)  # Also installs the handler: cnap_jax.envs loads MuJoCo on first use.

@@ -1,6 +1,7 @@
 """`python -m cnap_jax.plot`: runs on one figure, seeds pooled, lanes runs split by sampler, refusals in one sentence."""
 
 import dataclasses
+import json
 import shutil
 
 import matplotlib.image
@@ -11,10 +12,17 @@ from cnap_jax.config import AgentConfig, TrainConfig
 from tiny_runs import write_run
 
 
+def copy_with_seed(run_dir, copy, seed: int):
+    """A copy of a run folder that says it trained from base seed `seed`, as a second run of the same settings would."""
+    shutil.copytree(run_dir, copy)
+    config = json.loads((copy / "config.json").read_text())
+    (copy / "config.json").write_text(json.dumps({**config, "seed": seed}))
+    return copy
+
+
 def test_plot_cli_draws_runs_on_one_figure(reference_run, tmp_path, capsys):
     run_dir = reference_run.run_dir
-    second = tmp_path / "second"
-    shutil.copytree(run_dir, second)
+    second = copy_with_seed(run_dir, tmp_path / "second", seed=7)
     out = tmp_path / "curves.png"
 
     # Two PPO runs pool into one curve over their 2 + 2 seeds.
@@ -29,13 +37,17 @@ def test_plot_cli_draws_runs_on_one_figure(reference_run, tmp_path, capsys):
 
 def test_curves_pool_seeds_and_refuse_mismatched_runs(reference_run, tmp_path, capsys):
     run_dir = reference_run.run_dir
-    curves, envs = plot.curves_from_runs([run_dir, run_dir])
+    curves, envs = plot.curves_from_runs([run_dir, copy_with_seed(run_dir, tmp_path / "seed_7", seed=7)])
     steps, returns = curves["PPO"]
     assert envs == ["mountaincar"] and returns.shape == (4, len(steps))
     np.testing.assert_array_equal(returns[:2], returns[2:])
+    # Seeds that would count twice: one folder twice, or two runs of one base seed.
+    assert plot.main([str(run_dir), str(run_dir), "--labels", "a", "a"]) == 2
+    assert capsys.readouterr().err == "error: a run folder is given twice; its seeds would count twice.\n"
+    assert plot.main([str(run_dir), str(copy_with_seed(run_dir, tmp_path / "seed_0", seed=0))]) == 2
+    assert f"{tmp_path / 'seed_0'} and another run pooled as 'PPO' share the base seed 0" in capsys.readouterr().err
 
-    shorter = tmp_path / "shorter"
-    shutil.copytree(run_dir, shorter)
+    shorter = copy_with_seed(run_dir, tmp_path / "shorter", seed=8)
     lines = (shorter / "metrics.csv").read_text().splitlines(keepends=True)
     (shorter / "metrics.csv").write_text("".join(lines[:-4]))
     assert plot.main([str(run_dir), str(shorter), "--out", str(tmp_path / "x.png")]) == 2
@@ -49,8 +61,8 @@ def test_a_default_label_pools_runs_that_differ_in_their_seeds_alone(tmp_path, c
     runs = {
         "seeds_0_1": base,
         "seeds_2_3": dataclasses.replace(base, seed=2, eval_episodes=5),
-        "uniform": dataclasses.replace(base, agent=AgentConfig(kind="cnap", sampler="uniform")),
-        "halfcheetah": dataclasses.replace(base, env="halfcheetah", agent=AgentConfig(kind="cnap", sampler="uniform", num_bins=5)),
+        "uniform": dataclasses.replace(base, seed=4, agent=AgentConfig(kind="cnap", sampler="uniform")),
+        "halfcheetah": dataclasses.replace(base, seed=6, env="halfcheetah", agent=AgentConfig(kind="cnap", sampler="uniform", num_bins=5)),
     }
     for name, config in runs.items():
         write_run(tmp_path / name, config, {})
@@ -69,8 +81,9 @@ def test_a_lanes_run_draws_one_curve_per_sampler(tmp_path):
     config = TrainConfig(env="humanoid", agent=AgentConfig(kind="cnap", lane_samplers=samplers), num_seeds=4)
     run_dir = tmp_path / "lanes"
     write_run(run_dir, config, {})
+    write_run(tmp_path / "lanes_again", config, {})
 
-    curves, envs = plot.curves_from_runs([run_dir, run_dir], labels=["CNAP", "CNAP"])
+    curves, envs = plot.curves_from_runs([run_dir, tmp_path / "lanes_again"], labels=["CNAP", "CNAP"])
     assert envs == ["humanoid"] and list(curves) == ["CNAP manual_gaussian", "CNAP uniform"]
     # Seeds 0, 1 plan with the first sampler and 2, 3 with the second; the two runs pool.
     np.testing.assert_array_equal(curves["CNAP uniform"][1], [[21, 22], [31, 32], [21, 22], [31, 32]])

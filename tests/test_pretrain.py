@@ -3,6 +3,7 @@
 import contextlib
 import io
 import os
+import shlex
 import shutil
 import signal
 import time
@@ -119,6 +120,9 @@ def test_an_executor_in_the_output_folder_is_kept_unless_replace_is_given(pretra
     assert command([*tiny, "--seed", "1", "--out", str(out), "--replace"]) == 0
     replaced = load_executor("erdos_renyi", tmp_path)[1]
     assert replaced["params_sha256"] != manifest["params_sha256"] and replaced["config"]["seed"] == 1 and "replace" not in replaced["config"]
+    # The command that rebuilds it, from its settings (not this process's argv, which is pytest's).
+    flags = [part for name, value in TINY.items() for part in (f"--{name.replace('_', '-')}", str(value))]  # In the fields' order.
+    assert replaced["command"] == shlex.join(["python", "-m", "cnap_jax.pretrain", "--graph", "erdos_renyi", "--seed", "1", *flags])
 
 
 def test_invalid_settings_are_refused_in_one_sentence(tmp_path, capsys):

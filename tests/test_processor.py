@@ -177,6 +177,7 @@ def test_a_ctrl_c_during_the_renames_arrives_once_the_new_executor_is_in_place(t
     finally:
         signal.signal(signal.SIGINT, previous_handler)
     assert restore_executor("mine", root=tmp_path)[1]["version"] == "new"
+    assert sorted(path.name for path in (tmp_path / "mine").iterdir()) == ["checkpoint", "manifest.json"], "the old one is removed too"
 
 
 def test_a_corrupt_shipped_executor_is_rebuilt_where_it_is_read(tmp_path, monkeypatch):

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -107,12 +108,15 @@ def register_env(name: str, build: Callable[[], EnvCore], presets_like: str | No
 
     Raises:
         ValueError: `name` is new and `presets_like` is not one of `ENV_NAMES`, or `name` is
-            one of them and `presets_like` is given (its presets are its own).
+            one of them and `presets_like` is given (its presets are its own), or `name` is not
+            a word of letters, digits, `_`, `-` and `.` (it names run folders).
     """
     if name in ENV_NAMES:
         if presets_like is not None:
             raise ValueError(f"{name!r} is a shipped env, whose presets are its own; drop presets_like.")
-    else:
+    elif presets_like is not None or name not in _BUILDERS:  # An env added before keeps its presets unless given others.
+        if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]*", name):
+            raise ValueError(f"an env's name is a word of letters, digits, '_', '-' and '.', as it names run folders; got {name!r}.")
         if presets_like not in ENV_NAMES:
             raise ValueError(f"{name!r} is a new env: name the shipped env whose presets it takes, presets_like= one of "
                              f"{', '.join(ENV_NAMES)}.")

@@ -270,7 +270,7 @@ def save_executor(directory: Path, executor_params: Any, manifest: dict) -> dict
 
     Both are written beside the old ones first and then renamed into place with
     Ctrl-C and SIGTERM held back (`signals_held_back`), so that a save stopped
-    midway leaves the old executor whole (only SIGKILL during the renames can part them).
+    midway leaves the old executor whole (only SIGKILL, or a failed rename, between the renames can part them).
 
     Args:
       directory: where to write ``checkpoint/`` and ``manifest.json`` (replaced).
@@ -297,7 +297,7 @@ def save_executor(directory: Path, executor_params: Any, manifest: dict) -> dict
             checkpoint.rename(old_checkpoint)
         new_checkpoint.rename(checkpoint)
         new_manifest.replace(manifest_path)
-    shutil.rmtree(old_checkpoint, ignore_errors=True)
+        shutil.rmtree(old_checkpoint, ignore_errors=True)  # Here: a signal held back arrives at the block's end.
     return manifest
 
 

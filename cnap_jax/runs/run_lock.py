@@ -50,8 +50,8 @@ def hold_run_folder(run_dir: Path) -> Iterator[None]:
     Raises:
       RunLocked: another live process holds it.
     """
-    run_dir = Path(run_dir)
-    created = [folder for folder in (run_dir.absolute(), *run_dir.absolute().parents) if not folder.exists()]  # The run folder first.
+    run_dir = Path(os.path.abspath(run_dir))  # Without `..`: mkdir would make the folder before it, and none would remove it.
+    created = [folder for folder in (run_dir, *run_dir.parents) if not folder.exists()]  # The run folder first.
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / LOCK_FILE, "a+") as lock_file:
         try:
@@ -71,15 +71,19 @@ def hold_run_folder(run_dir: Path) -> Iterator[None]:
             yield
         finally:
             lock_file.truncate(0)
-            if created and run_dir.is_dir() and os.listdir(run_dir) == [LOCK_FILE]:
-                os.unlink(run_dir / LOCK_FILE)
+            # The run folder may be gone already: a new run that fails before its first checkpoint removes it.
+            if created and (not run_dir.is_dir() or os.listdir(run_dir) == [LOCK_FILE]):
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(run_dir / LOCK_FILE)
                 _remove_empty_folders(created)
 
 
 def _remove_empty_folders(folders: list[Path]) -> None:
-    """Removes `folders` in their order, each one if it is empty, stopping at the first that is not."""
+    """Removes `folders` in their order, each one if it is empty (or passed over if gone), stopping at the first that is not."""
     for folder in folders:
         try:
             os.rmdir(folder)
-        except OSError:  # Not empty (another process's run, or this one's compilation cache), or gone.
+        except FileNotFoundError:
+            continue
+        except OSError:  # Not empty: another process's run, or this one's compilation cache.
             return
