@@ -64,7 +64,7 @@ def main(config: PretrainConfig) -> dict:
     wall_seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - start_cpu
     print(f"held-out metrics ({manifest['held_out']['graphs']}): {json.dumps(metrics)}")
     # Absolute: a relative --out could read as a shipped executor's name, or from another folder.
-    print(f"wrote {config.out_dir}; train with it: python -m cnap_jax.train --agent cnap --executor {config.out_dir.absolute()}")
+    print(f"wrote {config.out_dir}; train with it: python -m cnap_jax.train --env ENV --agent cnap --executor {config.out_dir.absolute()}")
     print(f"pretraining wall time: {wall_seconds:.1f} s (training {train_seconds:.1f} s; CPU time {cpu_seconds:.1f} s)")
     return manifest
 

@@ -270,12 +270,14 @@ def train(config: PretrainConfig, show_progress: bool = True) -> tuple[Any, list
         return params, opt_state, jnp.mean(losses)
 
     losses = []
-    calls = tqdm.trange(config.train_steps // config.updates_per_call, desc="pretrain", disable=not show_progress)
-    with jax.default_matmul_precision(MATMUL_PRECISION):
-        for call in calls:
+    num_calls = config.train_steps // config.updates_per_call
+    bar = tqdm.tqdm(total=num_calls * config.updates_per_call, desc="pretrain", unit="step", disable=not show_progress)
+    with bar, jax.default_matmul_precision(MATMUL_PRECISION):
+        for call in range(num_calls):
             params, opt_state, loss = run_updates(params, opt_state, call * config.updates_per_call)
             losses.append(float(loss))
-            calls.set_postfix(loss=f"{losses[-1]:.2e}")
+            bar.update(config.updates_per_call)
+            bar.set_postfix(loss=f"{losses[-1]:.2e}")
     return params, losses
 
 
