@@ -1,8 +1,10 @@
 """What the commands show a user around their work: their names, a quiet start, durations, defaults."""
 
+import ast
 import contextlib
 import dataclasses
 import errno
+import inspect
 import io
 import json
 import shutil
@@ -14,6 +16,7 @@ import pytest
 import tyro
 
 from cnap_jax import cli, evaluate, plot
+from cnap_jax import config as config_module
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import ConfigError, preset
 from cnap_jax.runs.folder import RunFolder
@@ -43,6 +46,23 @@ def test_the_ablation_flags_reach_the_config_and_cnap_only_ones_are_refused_for_
             preset("mountaincar", "authors").agent, kind="cnap", planning="zeroed", executor="cartpole_tree"))
     with pytest.raises(ConfigError, match="agent.planning only applies to the cnap agent; drop it or"):
         cli.config_from_args(tyro.cli(cli.TrainArgs, args=["--env", "mountaincar", "--planning", "none"]))
+
+
+def field_docstrings(module, class_name: str) -> dict[str, str]:
+    """The docstring under each field of a dataclass, read from its module's source."""
+    (node,) = [node for node in ast.walk(ast.parse(inspect.getsource(module))) if isinstance(node, ast.ClassDef) and node.name == class_name]
+    return {
+        field.target.id: text.value.value for field, text in zip(node.body, node.body[1:])
+        if isinstance(field, ast.AnnAssign) and isinstance(text, ast.Expr) and isinstance(text.value, ast.Constant)
+    }
+
+
+def test_every_cnap_flag_is_refused_for_ppo():
+    """A flag of the CLI that sets a CNAP field must be in CNAP_ONLY_FIELDS, or --agent ppo would take it silently."""
+    flags = [name for name, text in field_docstrings(cli, "TrainArgs").items() if text.startswith("CNAP")]
+    agent_docs = field_docstrings(config_module, "AgentConfig")
+    assert all(agent_docs[name].startswith("CNAP:") for name in cli.CNAP_ONLY_FIELDS)
+    assert len(flags) == len(cli.CNAP_ONLY_FIELDS), f"the CNAP flags {flags} against CNAP_ONLY_FIELDS {cli.CNAP_ONLY_FIELDS}"
 
 
 def test_a_relative_executor_path_is_kept_absolute_so_the_run_resumes_from_any_folder(tmp_path, monkeypatch):
