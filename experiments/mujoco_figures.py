@@ -47,6 +47,7 @@ EXPERIMENTS = Path(__file__).parent
 RESULTS = EXPERIMENTS / "results"
 FIGURES = {4: ("swimmer", "halfcheetah"), 5: ("humanoid", "humanoidstandup")}
 SAMPLERS = ("manual_gaussian", "learned_gaussian", "reuse_policy", "learned_sampling")
+"""The four samplers of the paper's Figures 4 and 5 (of `cnap_jax.agents.samplers.SAMPLERS`, which holds others too)."""
 SAMPLER_TITLES = {
     "manual_gaussian": "Manual-Gaussian",
     "learned_gaussian": "Learned-Gaussian",
