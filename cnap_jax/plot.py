@@ -22,6 +22,7 @@ from cnap_jax.config import ConfigError, TrainConfig
 from cnap_jax.failures import check_writable_file
 from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.runs.folder import RunFolder, read_run_file
+from cnap_jax.training.checkpoints import training_differences
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,7 +60,7 @@ def curves_from_runs(
     if labels is not None and len(labels) != len(run_dirs):
         raise ValueError(f"give one label per run folder: {len(labels)} labels for {len(run_dirs)} folders.")
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    settings_by_label: dict[str, tuple[Path, dict]] = {}
+    first_run_by_label: dict[str, tuple[Path, TrainConfig]] = {}
     base_seeds: dict[str, set[int]] = {}
     envs: list[str] = []
     if not run_dirs:
@@ -78,8 +79,9 @@ def curves_from_runs(
             label = labels[index]
         else:
             label = paper_label(config.agent.kind, config.agent.executor)
-            first_dir, first_settings = settings_by_label.setdefault(label, (Path(run_dir), _settings_beside_seeds(config)))
-            if differing := sorted(key for key, value in _settings_beside_seeds(config).items() if first_settings.get(key) != value):
+            first_dir, first_config = first_run_by_label.setdefault(label, (Path(run_dir), config))
+            same_seeds = dataclasses.replace(config, seed=first_config.seed, num_seeds=first_config.num_seeds)
+            if differing := sorted(training_differences(first_config, same_seeds)):
                 raise ValueError(
                     f"{first_dir} and {run_dir} would be pooled as {label!r} but differ in {', '.join(differing[:3])}"
                     + (" and more" if len(differing) > 3 else "") + "; label them apart with --labels."
@@ -101,23 +103,6 @@ def curves_from_runs(
         if config.env not in envs:
             envs.append(config.env)
     return curves, envs
-
-
-def _settings_beside_seeds(config: TrainConfig) -> dict[str, object]:
-    """A run's settings as flat `field.subfield -> value`, but for its seeds and evaluation (runs that differ only there pool)."""
-    settings = {}
-
-    def flatten(prefix: str, value: object) -> None:
-        if isinstance(value, dict):
-            for key, item in value.items():
-                flatten(f"{prefix}{key}.", item)
-        else:
-            settings[prefix[:-1]] = value
-
-    flatten("", dataclasses.asdict(config))
-    for name in ("seed", "num_seeds", "eval_episodes"):
-        settings.pop(name)
-    return settings
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -131,16 +131,21 @@ def _flatten(data: dict, prefix: str = "") -> dict[str, Any]:
     return flat
 
 
-def config_differences(saved: TrainConfig, requested: TrainConfig) -> list[str]:
-    """`field (saved X, requested Y)` for every field that changes training.
+def training_differences(first: TrainConfig, second: TrainConfig) -> list[str]:
+    """The dotted names (`agent.sampler`) of the fields that change training and differ, in field order.
 
-    `eval_episodes` only changes the final evaluation, so it may differ.
+    `eval_episodes` only changes the final evaluation, so it is not one of them.
     """
+    first_fields, second_fields = _flatten(config_to_json(first)), _flatten(config_to_json(second))
+    return [name for name in first_fields if name != "eval_episodes" and first_fields[name] != second_fields[name]]
+
+
+def config_differences(saved: TrainConfig, requested: TrainConfig) -> list[str]:
+    """`field (saved X, requested Y)` for every field of `training_differences`."""
     saved_fields, requested_fields = _flatten(config_to_json(saved)), _flatten(config_to_json(requested))
     return [
         f"{name} (saved {saved_fields[name]!r}, requested {requested_fields[name]!r})"
-        for name in saved_fields
-        if name != "eval_episodes" and saved_fields[name] != requested_fields[name]
+        for name in training_differences(saved, requested)
     ]
 
 
