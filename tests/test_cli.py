@@ -136,6 +136,22 @@ def test_a_run_killed_before_its_first_checkpoint_is_started_anew_under_its_name
     assert len((run_dir / "processes.jsonl").read_text().splitlines()) == 1, "the killed process's line went with it"
 
 
+@pytest.mark.parametrize("foreign", ["another program's config", "other files beside"])
+def test_a_new_run_refuses_a_folder_of_other_files_that_holds_a_config_json(tmp_path, reference_run, capsys, foreign):
+    run_dir = tmp_path / "run"
+    (run_dir / "data").mkdir(parents=True)
+    (run_dir / "data" / "kept.txt").write_text("kept")
+    if foreign == "another program's config":
+        (run_dir / "config.json").write_text('{"model_type": "bert"}')
+        shutil.rmtree(run_dir / "data")
+    else:
+        shutil.copy(reference_run.run_dir / "config.json", run_dir / "config.json")
+    before = folder_snapshot(run_dir)
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 2
+    assert f"{run_dir} exists and is not empty; choose another --name or --out." in capsys.readouterr().err
+    assert folder_snapshot(run_dir) == before
+
+
 def test_a_failure_after_the_evaluation_leaves_a_run_that_resume_finishes(tmp_path, monkeypatch, capsys):
     def full_disk(*_):
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "run" / "params"))

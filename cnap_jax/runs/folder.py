@@ -29,7 +29,7 @@ from cnap_jax.runs.episodes import summarize
 from cnap_jax.runs.provenance import machine
 from cnap_jax.runs.run_lock import LOCK_FILE, hold_run_folder
 from cnap_jax.training.checkpoints import CHECKPOINT_DIR, CheckpointError, config_from_json, config_to_json, has_checkpoint
-from cnap_jax.training.metrics_log import METRICS_FILE, read_metrics
+from cnap_jax.training.metrics_log import METRICS_FILE, TENSORBOARD_DIR, read_metrics
 
 
 def read_run_file(path: Path, read: Callable[[], Any]) -> Any:
@@ -91,11 +91,21 @@ class RunFolder:
         shutil.rmtree(self.path, ignore_errors=True)
 
     def stopped_before_first_checkpoint(self) -> bool:
-        """Whether the folder holds a run that stopped before anything worth keeping: its config.json, but no complete
-        checkpoint, metrics, evaluation or final parameters."""
-        return self.config_path.exists() and not self.has_checkpoint() and not any(
+        """Whether the folder holds a run that stopped before anything worth keeping: a config.json of this package, no
+        complete checkpoint, metrics, evaluation or final parameters, and nothing a run does not write before them (a
+        folder of other files, or another program's config.json, is not such a run)."""
+        if not self.config_path.exists() or self.has_checkpoint() or any(
             path.exists() for path in (self.metrics_path, self.eval_path, self.params_path)
-        )
+        ):
+            return False
+        started_run_names = {self.config_path.name, self.processes_path.name, LOCK_FILE, CHECKPOINT_DIR, TENSORBOARD_DIR}
+        if any(path.name not in started_run_names for path in self.path.iterdir()):
+            return False
+        try:
+            self.read_config()
+        except (OSError, ValueError, TypeError, AttributeError, CheckpointError):
+            return False
+        return True
 
     def clear(self) -> None:
         """Deletes all it holds but the lock file, which the process that clears it holds."""
