@@ -1,15 +1,17 @@
 """`python -m cnap_jax.pretrain`: pretrains a value-iteration executor, measures it on held-out MDPs and saves it.
 
 The training and the measures are `cnap_jax.gnn_executor.imitation`. The output folder is
-checked before training, so that a folder that cannot be written costs no training and an
-executor already there is not replaced without `--replace` (runs name their executor by its
-folder); an expected failure ends in one sentence (`cnap_jax.failures`).
+checked before training, so that a folder that cannot be written costs no training, and an
+executor already there (runs name their executor by its folder), or another program's
+`checkpoint/` or `manifest.json`, is not replaced without `--replace`. A pretraining that
+diverges saves nothing. An expected failure ends in one sentence (`cnap_jax.failures`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import platform
 import shlex
 import signal
@@ -21,12 +23,17 @@ from typing import Annotated, NoReturn
 
 import flax
 import jax
+import numpy as np
 import tyro
 
 from cnap_jax.config import ConfigError
 from cnap_jax.failures import check_writable_folder, exit_process, quiet_library_noise, report
 from cnap_jax.gnn_executor.imitation import HELD_OUT_KEY, PretrainConfig, evaluate, held_out_graphs, summarize, train
-from cnap_jax.gnn_executor.processor import MANIFEST_FILE, ExecutorLoadError, restore_executor, save_executor
+from cnap_jax.gnn_executor.processor import CHECKPOINT_DIR, MANIFEST_FILE, ExecutorLoadError, restore_executor, save_executor
+
+
+class Diverged(RuntimeError):
+    """The executor's parameters or training loss became NaN or infinite; nothing is saved."""
 
 
 def main(config: PretrainConfig) -> dict:
@@ -34,6 +41,9 @@ def main(config: PretrainConfig) -> dict:
     start, start_cpu = time.perf_counter(), time.process_time()
     params, losses = train(config)
     train_seconds = time.perf_counter() - start
+    if not (math.isfinite(losses[-1]) and all(bool(np.isfinite(leaf).all()) for leaf in jax.tree.leaves(params))):
+        raise Diverged(f"the pretraining diverged (last mean loss {losses[-1]:.4g}); nothing was saved to {config.out_dir}. "
+                       "Lower --learning-rate or --input-noise.")
     metrics = summarize(evaluate(params, held_out_graphs(config), config.vi_steps, config.vi_tolerance))
     manifest = {
         "graph_type": config.graph,
@@ -83,13 +93,19 @@ def pretrain_command_of(config: PretrainConfig) -> str:
     return shlex.join(["python", "-m", "cnap_jax.pretrain", *flags])
 
 
-def holds_executor(directory: Path) -> bool:
-    """Whether `directory` holds an executor that loads (a missing or corrupt one is no loss to replace)."""
+def check_output_folder(directory: Path) -> None:
+    """Raises ConfigError if `directory` holds what saving an executor there would replace: an executor that loads,
+    or a `checkpoint/` or `manifest.json` that does not read as one (another program's files, or a damaged executor)."""
     try:
         restore_executor(directory.name, directory.parent)
     except ExecutorLoadError:
-        return False
-    return True
+        held = [name for name in (CHECKPOINT_DIR + "/", MANIFEST_FILE) if (directory / name.rstrip("/")).exists()]
+        if held:
+            raise ConfigError(f"{directory} holds {' and '.join(held)}, which do not read as an executor and saving one "
+                              "there would replace; choose another --out, or pass --replace to overwrite them.") from None
+        return
+    raise ConfigError(f"{directory} already holds an executor, which the runs trained with it read; "
+                      "choose another --out, or pass --replace (those runs will then refuse to resume or evaluate).")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +115,7 @@ class PretrainArgs:
     config: Annotated[PretrainConfig, tyro.conf.arg(name="")]
     """The pretraining's settings, whose flags stand at the top level."""
     replace: bool = False
-    """Replace a readable executor already in the output folder (the runs trained with it would then be refused by --resume and evaluate); without it, such a folder is refused before training."""
+    """Replace the executor in the output folder, or its damaged files (the runs trained with it would then be refused by --resume and evaluate); without it, a folder holding `checkpoint/` or `manifest.json` is refused before training."""
 
 
 def _manifest_text(directory: Path) -> str | None:
@@ -132,13 +148,15 @@ def command(argv: list[str] | None = None) -> int:
     with quiet_library_noise():
         try:
             check_writable_folder(config.out_dir)
-            if not args.replace and holds_executor(config.out_dir):
-                raise ConfigError(f"{config.out_dir} already holds an executor, which the runs trained with it read; "
-                                  "choose another --out, or pass --replace (those runs will then refuse to resume or evaluate).")
+            if not args.replace:
+                check_output_folder(config.out_dir)
             main(config)
         except ConfigError as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
+        except Diverged as error:  # Exit 3, as for a training run's non-finite loss.
+            print(f"error: {error}", file=sys.stderr)
+            return 3
         except (KeyboardInterrupt, Terminated) as stop:
             # A signal held back by save_executor's renames arrives once the new executor is in place.
             stopped = "interrupted" if isinstance(stop, KeyboardInterrupt) else "stopped by SIGTERM"

@@ -125,11 +125,39 @@ def test_an_executor_in_the_output_folder_is_kept_unless_replace_is_given(pretra
     assert replaced["command"] == shlex.join(["python", "-m", "cnap_jax.pretrain", "--graph", "erdos_renyi", "--seed", "1", *flags])
 
 
+def test_files_that_are_not_an_executor_are_kept_unless_replace_is_given(tmp_path, capsys):
+    out = tmp_path / "models"
+    (out / "checkpoint").mkdir(parents=True)
+    (out / "checkpoint" / "model.ckpt").write_text("kept")
+    (out / "manifest.json").write_text('{"my": "manifest"}')
+    assert command(["--out", str(out)]) == 2
+    assert capsys.readouterr().err == (f"error: {out} holds checkpoint/ and manifest.json, which do not read as an executor "
+                                       "and saving one there would replace; choose another --out, or pass --replace to overwrite them.\n")
+    assert (out / "checkpoint" / "model.ckpt").read_text() == "kept" and (out / "manifest.json").read_text() == '{"my": "manifest"}'
+
+
 def test_invalid_settings_are_refused_in_one_sentence(tmp_path, capsys):
     assert command(["--train-steps", "10", "--out", str(tmp_path / "executor")]) == 2
     error = capsys.readouterr().err
     assert error.startswith("error: ") and error.count("\n") == 1 and "Traceback" not in error
     assert not (tmp_path / "executor").exists()
+
+
+@pytest.mark.parametrize("flag", ["--learning-rate=inf", "--input-noise=nan", "--vi-tolerance=nan"])
+def test_a_non_finite_setting_is_refused(tmp_path, capsys, flag):
+    assert command([flag, "--out", str(tmp_path / "executor")]) == 2
+    assert "finite" in capsys.readouterr().err
+    assert not (tmp_path / "executor").exists()
+
+
+def test_a_diverged_pretraining_saves_nothing_and_keeps_the_executor_it_was_to_replace(pretrained, tmp_path, monkeypatch, capsys):
+    root, manifest, _ = pretrained
+    out = tmp_path / "erdos_renyi"
+    shutil.copytree(root / "erdos_renyi", out)
+    monkeypatch.setattr("cnap_jax.pretrain.train", lambda config: (jax.tree.map(lambda leaf: leaf * np.nan, restore_executor("erdos_renyi", root)[0]), [np.nan]))
+    assert command(["--out", str(out), "--replace"]) == 3
+    assert capsys.readouterr().err == f"error: the pretraining diverged (last mean loss nan); nothing was saved to {out}. Lower --learning-rate or --input-noise.\n"
+    assert load_executor("erdos_renyi", tmp_path)[1] == manifest
 
 
 def test_sigterm_ends_the_pretraining_in_one_sentence(tmp_path, monkeypatch, capsys):

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -119,11 +120,11 @@ class PretrainConfig:
             raise ConfigError(f"edge_probability must be in (0, 1], got {self.edge_probability}.")
         if not 0.0 < self.discount < 1.0:
             raise ConfigError(f"discount must be in (0, 1), got {self.discount}.")
-        if not self.learning_rate > 0.0:
-            raise ConfigError(f"learning_rate must be positive, got {self.learning_rate}.")
+        if not 0.0 < self.learning_rate < math.inf:
+            raise ConfigError(f"learning_rate must be positive and finite, got {self.learning_rate}.")
         for field in ("vi_tolerance", "input_noise"):
-            if getattr(self, field) < 0.0:
-                raise ConfigError(f"{field} must be non-negative, got {getattr(self, field)}.")
+            if not 0.0 <= getattr(self, field) < math.inf:
+                raise ConfigError(f"{field} must be non-negative and finite, got {getattr(self, field)}.")
         if self.train_steps % self.updates_per_call:
             raise ConfigError(
                 f"train_steps ({self.train_steps}) must be a multiple of updates_per_call ({self.updates_per_call})."
