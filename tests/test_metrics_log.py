@@ -74,8 +74,10 @@ def test_resumed_logger_drops_what_came_after_the_checkpoint(tmp_path):
         (lambda text: text.replace("seed,update", "seed,updat", 1), "its first line is not a header that begins with seed,update"),
         (lambda text: text.replace("\n0,2,", "\n0,x,", 1), "line 3 has no update number"),
         (lambda text: text.replace("loss/total", "loss/totl", 1), "its header's columns are not this run's metrics"),
+        (lambda text: text.replace("\n0,1,", "\n0,1,x", 1), "line 2 is not one number per column of its header"),
+        (lambda text: text.replace("\n0,2,", "\n0,2,,", 1), "line 3 is not one number per column of its header"),
     ],
-    ids=["header", "row", "columns"],
+    ids=["header", "row", "columns", "value", "row-length"],
 )
 def test_a_damaged_log_is_refused_on_resume_and_left_as_it_was(tmp_path, damage, what):
     config = preset("mountaincar")

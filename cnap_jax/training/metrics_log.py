@@ -45,6 +45,15 @@ def _damaged(path: Path, what: str, last_update: int) -> MetricsLogDamaged:
     )
 
 
+def _is_number(text: str) -> bool:
+    """Whether `text` reads as a float (nan and inf included: the log records them as the NaN guard met them)."""
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _truncate_metrics(path: Path, last_update: int) -> list[str] | None:
     """Keeps the header and the rows of updates up to `last_update`; replaces the file atomically.
 
@@ -52,7 +61,8 @@ def _truncate_metrics(path: Path, last_update: int) -> list[str] | None:
       The header's columns; None if the file held no complete line (it is removed).
 
     Raises:
-      MetricsLogDamaged: the header does not begin with `seed,update`, or a row's update is not a number.
+      MetricsLogDamaged: the header does not begin with `seed,update`, a row's update is not a number, or a row
+        kept is not one number per column (the learning curve, drawn after the run's last update, reads them all).
     """
     lines = _complete_lines(path)
     if not lines:
@@ -67,6 +77,8 @@ def _truncate_metrics(path: Path, last_update: int) -> list[str] | None:
         if len(row) < 2 or not row[1].isdigit():
             raise _damaged(path, f"line {number} has no update number", last_update)
         if int(row[1]) <= last_update:
+            if len(row) != len(header) or not row[0].isdigit() or not all(map(_is_number, row[2:])):
+                raise _damaged(path, f"line {number} is not one number per column of its header", last_update)
             kept.append(line)
     write_atomically(path, "".join(kept))
     return header
