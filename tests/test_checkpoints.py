@@ -1,6 +1,7 @@
 """Checkpoints: config.json's round trip, the last K kept, corrupt and partial ones passed over and set aside, refusals that change nothing."""
 
 import json
+import re
 import shutil
 import warnings
 
@@ -46,6 +47,15 @@ def test_config_from_json_rejects_unknown_fields():
     data = config_to_json(preset("mountaincar"))
     data["ppo"]["warp_drive"] = True
     with pytest.raises(CheckpointError, match="warp_drive"):
+        config_from_json(data)
+
+
+@pytest.mark.parametrize("value, field", [("1", "num_seeds"), (None, "gamma"), (["a", 1], "lane_samplers"), (True, "num_envs")])
+def test_config_from_json_rejects_values_of_another_type(value, field):
+    data = config_to_json(preset("mountaincar"))
+    section = next(part for part in (data, data["ppo"], data["agent"]) if field in part)
+    section[field] = value
+    with pytest.raises(CheckpointError, match=re.escape(f"the saved configuration's {field} is {value!r}, not of its type")):
         config_from_json(data)
 
 

@@ -76,6 +76,27 @@ def test_evaluate_falls_back_to_the_final_params_without_checkpoints(tmp_path, r
     assert f"eval/greedy_return: {greedy['mean']:.2f} +- {greedy['std']:.2f} over 5 episodes x 2 seed(s)" in capsys.readouterr().out
 
 
+@pytest.mark.parametrize("damage", ["truncated config", "a field of the wrong type", "corrupt params"])
+def test_evaluate_refuses_damaged_final_files_in_one_sentence(tmp_path, reference_run, capsys, damage):
+    run_dir = tmp_path / "run"
+    shutil.copytree(reference_run.run_dir, run_dir)
+    shutil.rmtree(run_dir / "checkpoints")
+    config_path = run_dir / "config.json"
+    if damage == "truncated config":
+        config_path.write_text("{")
+    elif damage == "a field of the wrong type":
+        config_path.write_text(config_path.read_text().replace('"num_seeds": 2', '"num_seeds": "2"'))
+    else:
+        for file in (run_dir / "params").rglob("*"):
+            if file.is_file() and file.parent.name == "d":
+                file.write_text("garbage")
+    damaged = "config.json" if "config" in damage or "field" in damage else "params"
+    capsys.readouterr()
+    assert evaluate.main([str(run_dir), "--episodes", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {run_dir / damaged} does not read as a run folder's {damaged} (") and err.count("\n") == 1, err
+
+
 @pytest.mark.parametrize("finished", [False, True], ids=["unfinished", "finished"])
 def test_evaluate_warns_about_a_corrupt_checkpoint_in_one_line(tmp_path, reference_run, capfd, finished):
     run_dir = tmp_path / "run"

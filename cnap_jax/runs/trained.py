@@ -25,7 +25,7 @@ from cnap_jax.config import TrainConfig
 from cnap_jax.envs import make_env
 from cnap_jax.failures import first_line
 from cnap_jax.runs.episodes import act_on_raw_obs, record_episode
-from cnap_jax.runs.folder import RunFolder
+from cnap_jax.runs.folder import RunFolder, read_run_file
 from cnap_jax.training.checkpoints import CheckpointError, NoUsableCheckpoint, restore_latest
 from cnap_jax.training.loop import Trainer, make_train
 from cnap_jax.training.records import TrainState
@@ -107,11 +107,24 @@ class TrainedRun:
         return self.trainer.config
 
 
+def _read_or_refuse(path: Path, read: Callable[[], Any]) -> Any:
+    """`read()` of the run file `path`, or a CheckpointError that names the file and why it does not read."""
+    try:
+        return read_run_file(path, read)
+    except ValueError as error:
+        raise CheckpointError(str(error)) from error
+
+
+def _run_config(folder: RunFolder) -> TrainConfig:
+    """The run's config.json, or a CheckpointError that says why it does not read."""
+    return _read_or_refuse(folder.config_path, folder.read_config)
+
+
 def _load_final_params(folder: RunFolder) -> TrainedRun:
     """The run from its `params/` and `config.json`, which a finished run keeps when `checkpoints/` is gone."""
-    config = folder.read_config()
+    config = _run_config(folder)
     abstract = abstract_train_state(config)
-    params, obs_stats = folder.read_params(abstract.params, abstract.obs_stats)
+    params, obs_stats = _read_or_refuse(folder.params_path, lambda: folder.read_params(abstract.params, abstract.obs_stats))
     return TrainedRun(folder.path, trainer_for(config), params, obs_stats, config.ppo.num_updates)
 
 
@@ -131,7 +144,7 @@ def check_executor_unchanged(folder: RunFolder) -> None:
     recorded = folder.trained_executor_sha256()
     if recorded is None:
         return
-    config = folder.read_config()
+    config = _run_config(folder)
     now = executor_checksum(trainer_for(config).agent)
     if now != recorded:
         raise CheckpointError(

@@ -22,6 +22,7 @@ import logging
 import math
 import shutil
 import time
+import types
 import typing
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -105,8 +106,10 @@ def config_from_json(data: dict, cls: type = TrainConfig) -> Any:
     """The inverse of `config_to_json`; fields missing from `data` take their defaults.
 
     Raises:
-      CheckpointError: `data` names a field that `cls` does not have.
+      CheckpointError: `data` is not a JSON object of `cls`'s fields, or a value is not of its field's type.
     """
+    if not isinstance(data, dict):
+        raise CheckpointError(f"the saved configuration is {type(data).__name__}, not a JSON object of {cls.__name__}'s fields.")
     fields = {field.name for field in dataclasses.fields(cls)}
     unknown = sorted(set(data) - fields)
     if unknown:
@@ -115,9 +118,26 @@ def config_from_json(data: dict, cls: type = TrainConfig) -> Any:
     def field_value(name: str, value: Any) -> Any:
         if dataclasses.is_dataclass(hints[name]):
             return config_from_json(value, hints[name])
+        if not _has_type(value, hints[name]):
+            raise CheckpointError(f"the saved configuration's {name} is {value!r}, not of its type {hints[name]}.")
         return tuple(value) if isinstance(value, list) else value  # JSON has no tuples; configs hash.
 
     return cls(**{name: field_value(name, value) for name, value in data.items()})
+
+
+def _has_type(value: Any, hint: Any) -> bool:
+    """Whether a JSON value is of a config field's type (bool, int, float, str, tuple[X, ...], X | None)."""
+    if hint is float:  # JSON writes a whole float as it is, but a hand-written 1 is 1.0 too.
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint in (bool, str, type(None)):
+        return isinstance(value, hint)
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        return any(_has_type(value, option) for option in typing.get_args(hint))
+    if typing.get_origin(hint) is tuple:
+        return isinstance(value, (list, tuple)) and all(_has_type(item, typing.get_args(hint)[0]) for item in value)
+    return True
 
 
 def _flatten(data: dict, prefix: str = "") -> dict[str, Any]:
