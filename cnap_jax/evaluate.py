@@ -105,9 +105,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {flag} must be positive; got {value}.", file=sys.stderr)
             return 2
     try:
-        for flag, path, example in (("--video", args.video, "episode.mp4"), ("--frames", args.frames, "frames.png")):
+        for flag, path, example, formats in (
+            ("--video", args.video, "episode.mp4", rendering.VIDEO_FORMATS),
+            ("--frames", args.frames, "frames.png", rendering.FRAME_STRIP_FORMATS),
+        ):
             if path is not None:
-                check_writable_file(path, flag, example)
+                check_writable_file(path, flag, example, formats)
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

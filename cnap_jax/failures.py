@@ -118,16 +118,22 @@ def check_writable_folder(out: Path, flag: str = "--out", given: Path | None = N
         raise ConfigError(f"{flag} {given}: {existing} cannot be written ({error.strerror or first_line(error)}); choose another {flag}.") from None
 
 
-def check_writable_file(path: Path, flag: str, example: str) -> None:
-    """Raises ConfigError unless `path` names a file (not a folder) in a folder that exists or can be made and written.
+def check_writable_file(path: Path, flag: str, example: str, formats: Iterable[str]) -> None:
+    """Raises ConfigError unless `path` names a file (not a folder) of one of `formats`, in a folder that exists or can be made and written.
 
     Args:
       path: the file a command will write.
       flag: its command-line flag, for the message.
-      example: a file name to suggest when `path` is a folder.
+      example: a file name to suggest when `path` is a folder or of another format.
+      formats: the extensions its writer knows, without the dot.
     """
     if path.is_dir():
         raise ConfigError(f"{flag} {path} is a folder; name the file to write, e.g. {flag} {path / example}.")
+    formats = sorted(formats)
+    if path.suffix[1:].lower() not in formats:
+        given = f"the extension {path.suffix}" if path.suffix else "no extension"
+        raise ConfigError(f"{flag} {path} has {given}, which names no format it writes ({', '.join(formats)}); "
+                          f"e.g. {flag} {path.with_name(path.stem + Path(example).suffix)}.")
     check_writable_folder(path.parent, flag, given=path)
 
 

@@ -20,7 +20,7 @@ import tyro
 
 from cnap_jax.config import ConfigError, TrainConfig
 from cnap_jax.failures import check_writable_file
-from cnap_jax.runs.curves import curves_by_sampler, paper_label, plot_learning_curves
+from cnap_jax.runs.curves import FIGURE_FORMATS, curves_by_sampler, paper_label, plot_learning_curves
 from cnap_jax.runs.folder import RunFolder, read_run_file
 from cnap_jax.training.checkpoints import training_differences
 
@@ -73,8 +73,9 @@ def curves_from_runs(
         metrics = read_run_file(folder.metrics_path, folder.read_metrics)
         if not metrics["update"].size:
             raise ValueError(f"{run_dir}/{folder.metrics_path.name} holds no logged update yet.")
-        if metric not in metrics:
-            raise ValueError(f"{run_dir}/{folder.metrics_path.name} has no column {metric!r}.")
+        for column in (metric, "train/env_steps"):
+            if column == "update" or column not in metrics:
+                raise ValueError(f"{run_dir}/{folder.metrics_path.name} has no column {column!r}.")
         if labels is not None:
             label = labels[index]
         else:
@@ -108,7 +109,7 @@ def curves_from_runs(
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(PlotArgs, args=argv, prog="python -m cnap_jax.plot")
     try:
-        check_writable_file(args.out, "--out", "learning_curves.png")
+        check_writable_file(args.out, "--out", "learning_curves.png", FIGURE_FORMATS)
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

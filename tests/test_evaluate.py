@@ -133,6 +133,14 @@ def test_evaluate_refuses_a_folder_as_its_frames_before_evaluating(tmp_path, ref
     assert captured.out == "", "nothing was evaluated"
 
 
+@pytest.mark.parametrize("flag, name", [("--frames", "frames.xyz"), ("--frames", "frames"), ("--video", "episode.gif")])
+def test_evaluate_refuses_a_format_it_cannot_write_before_evaluating(tmp_path, reference_run, capsys, flag, name):
+    assert evaluate.main([str(reference_run.run_dir), flag, str(tmp_path / name)]) == 2
+    captured = capsys.readouterr()
+    assert captured.err.startswith(f"error: {flag} {tmp_path / name} has ") and "names no format it writes" in captured.err
+    assert captured.out == "", "nothing was evaluated"
+
+
 def test_evaluate_uses_a_finished_runs_params_when_no_checkpoint_is_usable(tmp_path, reference_run, capfd):
     run_dir = tmp_path / "run"
     shutil.copytree(reference_run.run_dir, run_dir)

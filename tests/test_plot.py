@@ -106,3 +106,18 @@ def test_plot_names_a_file_that_does_not_read_and_refuses_no_runs(reference_run,
     assert plot.main([str(starting), "--out", str(out)]) == 2
     assert capsys.readouterr().err == f"error: {starting}/metrics.csv holds no logged update yet.\n"
     assert not out.exists()
+
+
+def test_plot_refuses_a_format_it_cannot_write_and_metrics_it_cannot_draw(reference_run, tmp_path, capsys):
+    assert plot.main([str(reference_run.run_dir), "--out", str(tmp_path / "curves")]) == 2
+    assert capsys.readouterr().err.startswith(f"error: --out {tmp_path / 'curves'} has no extension, which names no format it writes (")
+    out = tmp_path / "curves.png"
+    assert plot.main([str(reference_run.run_dir), "--out", str(out), "--metric", "update"]) == 2
+    assert capsys.readouterr().err == f"error: {reference_run.run_dir}/metrics.csv has no column 'update'.\n"
+    no_steps = tmp_path / "no_steps"
+    shutil.copytree(reference_run.run_dir, no_steps)
+    metrics = no_steps / "metrics.csv"
+    metrics.write_text(metrics.read_text().replace("train/env_steps", "train/env_stepz", 1))
+    assert plot.main([str(no_steps), "--out", str(out)]) == 2
+    assert capsys.readouterr().err == f"error: {no_steps}/metrics.csv has no column 'train/env_steps'.\n"
+    assert not out.exists()

@@ -9,9 +9,13 @@ import numpy as np
 
 # The object API draws without pyplot's global backend, so that plotting in a notebook or a
 # headless process works alike.
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from cnap_jax.executors import SHIPPED_EXECUTORS
+
+FIGURE_FORMATS = tuple(FigureCanvasAgg.filetypes)
+"""The extensions `plot_learning_curves` can write (matplotlib's: png, pdf, svg, ...)."""
 
 
 def plot_learning_curves(

@@ -154,6 +154,12 @@ def episode_frames(env_name: str, inner_states: Any, width: int = 320, height: i
     return mujoco_frames(env_name, np.asarray(data.qpos), width, height)
 
 
+VIDEO_FORMATS = ("mp4",)
+"""The extensions `write_video` writes."""
+FRAME_STRIP_FORMATS = ("png", "jpg", "jpeg", "pdf", "svg")
+"""The extensions `write_frame_strip` writes (matplotlib's `imsave`)."""
+
+
 def write_video(frames: np.ndarray, path: Path, fps: int) -> None:
     """Writes frames `[L, H, W, 3]` as an H.264 MP4 (needs imageio and imageio-ffmpeg)."""
     try:
