@@ -45,7 +45,10 @@ def test_a_half_written_process_line_is_passed_over_and_a_damaged_one_named(tmp_
     folder.record_process(4)
     assert [process["resumed_at_update"] for process in folder.read_processes()] == [0, 4], "the next process's line is whole"
     folder.processes_path.write_text(folder.processes_path.read_text().replace('{"resumed_at_update": 4', '{"resumed_at_update: 4', 1))
-    with pytest.raises(CheckpointError, match=r"processes.jsonl line 2 is not JSON \(.*\); mend or delete that line"):
+    with pytest.raises(CheckpointError, match=r"processes.jsonl line 2 is not a JSON object \(.*\); mend or delete that line"):
+        folder.read_processes()
+    folder.processes_path.write_text("5\n")
+    with pytest.raises(CheckpointError, match=r"processes.jsonl line 1 is not a JSON object \(int, not an object\)"):
         folder.read_processes()
 
 

@@ -175,7 +175,7 @@ class RunFolder:
         the file was replaced whole) is passed over.
 
         Raises:
-          CheckpointError: a complete line is not JSON; the message names the file and the line.
+          CheckpointError: a complete line is not a JSON object; the message names the file and the line.
         """
         if not self.processes_path.exists():
             return []
@@ -185,12 +185,16 @@ class RunFolder:
             if not line.endswith("\n"):
                 break
             try:
-                processes.append(json.loads(line))
+                process = json.loads(line)
+                what = f"{type(process).__name__}, not an object"
             except json.JSONDecodeError as error:
+                process, what = None, error.msg
+            if not isinstance(process, dict):
                 raise CheckpointError(
-                    f"{self.processes_path} line {number} is not JSON ({error.msg}); mend or delete that line, which records "
-                    "one process of the run (its machine, start and seconds)."
+                    f"{self.processes_path} line {number} is not a JSON object ({what}); mend or delete that line, which "
+                    "records one process of the run (its machine, start and seconds)."
                 ) from None
+            processes.append(process)
         return processes
 
     def write_eval(
