@@ -47,6 +47,7 @@ def validate(config: TrainConfig) -> None:
         *_ppo_checks(config.ppo),
         (config.normalization.clip > 0, f"normalization.clip must be positive; got {config.normalization.clip}."),
         (config.num_seeds >= 1, f"num_seeds must be positive; got {config.num_seeds}."),
+        (-(2**63) <= config.seed < 2**63, f"seed must fit in 64 bits (-2**63 to 2**63 - 1), which PRNG keys take; got {config.seed}."),
         (config.eval_episodes >= 1, f"eval_episodes must be positive; got {config.eval_episodes}."),
     ]
     for ok, message in checks:
