@@ -80,7 +80,10 @@ def _os_error_sentence(error: OSError) -> str:
         errno.ENOENT: f"{path} does not exist.",
         errno.EISDIR: f"{path} is a folder, not a file.",
     }
-    return sentences.get(error.errno, f"{path}: {error.strerror or first_line(error)}.")
+    if error.errno in sentences:
+        return sentences[error.errno]
+    detail = (error.strerror or first_line(error)).rstrip(".")
+    return f"{error.filename}: {detail}." if error.filename else f"{detail}."
 
 
 def check_script_arguments(positive: dict[str, float | None], folders: dict[str, Path]) -> None:

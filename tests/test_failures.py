@@ -159,6 +159,10 @@ def test_out_of_memory_in_xla_is_one_sentence_and_leaves_no_folder(tmp_path, cap
 def test_unexpected_errors_keep_their_traceback():
     assert describe(KeyError("seed")) is None
     assert describe(OSError(30, "Read-only file system", "/runs/x")) == "/runs/x is on a read-only file system; choose a writable place for it."
+    # A library's OSError without errno or path (orbax's missing _METADATA) is its own sentence, with one period.
+    assert describe(FileNotFoundError("Metadata file (named _METADATA) does not exist at /runs/x/params.")) == (
+        "Metadata file (named _METADATA) does not exist at /runs/x/params."
+    )
 
 
 def test_a_compilation_cache_entry_jax_cannot_read_or_write_is_one_line(capsys):
