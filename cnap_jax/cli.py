@@ -412,6 +412,10 @@ def _check_arguments_here(args: TrainArgs) -> Path:
     if args.time_limit is not None and not args.time_limit > 0:
         raise ConfigError(f"time_limit must be a positive number of seconds; got {args.time_limit}.")
     if args.resume is not None:
+        defaults = TrainArgs()
+        if folder_flags := [flag for flag, field in (("--out", "out"), ("--name", "name")) if getattr(args, field) != getattr(defaults, field)]:
+            raise ConfigError(f"{' and '.join(folder_flags)} name a new run's folder, and --resume continues {args.resume} where "
+                              "it is; drop them.")
         if args.env is None and (ignored := flags_ignored_on_resume(args)):
             raise ConfigError(f"{', '.join(ignored)} would be ignored: --resume alone keeps the run's settings; drop them, "
                               "or add --env to check them against the run's.")

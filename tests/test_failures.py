@@ -138,6 +138,15 @@ def test_settings_given_beside_resume_alone_are_refused_not_ignored(tmp_path, ca
                                        "or add --env to check them against the run's.\n")
 
 
+@pytest.mark.parametrize("with_env", [False, True], ids=["alone", "with-env"])
+def test_a_new_runs_folder_flags_beside_resume_are_refused_not_ignored(tmp_path, capsys, with_env):
+    settings = TINY_ARGS if with_env else []
+    assert cli.main([*settings, "--resume", str(tmp_path), "--out", str(tmp_path / "elsewhere"), "--name", "other"]) == 2
+    assert capsys.readouterr().err == (f"error: --out and --name name a new run's folder, and --resume continues {tmp_path} "
+                                       "where it is; drop them.\n")
+    assert not (tmp_path / "elsewhere").exists()
+
+
 @pytest.mark.parametrize(
     "module, failing", [(training_run, "make_layout"), (chunked, "compile_chunk")], ids=["before-initialization", "compiling-the-chunk"]
 )
