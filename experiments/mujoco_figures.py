@@ -148,7 +148,7 @@ def train_command(args: Args, env: str, agent: str) -> list[str] | None:
     run_dir = args.runs_dir / run_name(env, agent)
     folder = RunFolder(run_dir)
     if agent == LANES and folder.config_path.exists():
-        trained = folder.read_config().agent.lane_samplers
+        trained = read_or_exit(folder.config_path, folder.read_config).agent.lane_samplers
         if trained != lane_samplers(args, env):
             raise SystemExit(f"error: {run_dir} trains the samplers {trained}, not {lane_samplers(args, env)}; "
                              "select those, or move the folder away.")
@@ -373,6 +373,11 @@ def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     folder = RunFolder(args.runs_dir / run_name(env, agent))
     if not folder.metrics_path.exists():
         return {}
+    config = read_or_exit(folder.config_path, folder.read_config)
+    trained = LANES if config.agent.lane_samplers else "ppo" if config.agent.kind == "ppo" else config.agent.sampler
+    if (config.env, trained) != (env, agent):
+        raise SystemExit(f"error: {folder.path} holds a run of {config.env}, {trained}, not of {env}, {agent} as its name says; "
+                         "move it aside, then run the command again.")
     metrics = read_or_exit(folder.metrics_path, folder.read_metrics)
     if not metrics["update"].size:
         return {}
@@ -383,7 +388,7 @@ def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     phases = read_or_exit(folder.processes_path, lambda: phase_seconds_of_run(folder))
     if agent != LANES:
         return {agent: Curve(metrics["update"], steps, returns, evaluation, card, wall, 1, phases)}
-    lanes = read_or_exit(folder.config_path, lambda: folder.read_config().seeds_by_sampler())
+    lanes = config.seeds_by_sampler()
     return {
         sampler: Curve(metrics["update"], steps, returns[seeds], evaluation.get("lanes", {}).get(sampler, {}), card, wall, len(lanes), phases)
         for sampler, seeds in lanes.items()

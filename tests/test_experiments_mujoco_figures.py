@@ -203,3 +203,13 @@ def test_a_damaged_run_file_or_curves_file_is_one_sentence_naming_it(tmp_path, l
     metrics = runs / "humanoid-ppo" / "metrics.csv"
     with pytest.raises(SystemExit, match=f"^error: --curves {metrics} is not a report's mujoco_curves.csv: it lacks the columns agent, env, "):
         script.figures_from_curves(dataclasses.replace(args, command="figure", curves=(metrics,)))
+
+
+def test_a_run_folder_whose_run_is_another_env_or_agent_than_its_name_is_refused(tmp_path, load_experiment):
+    script = load_experiment("mujoco_figures")
+    runs = tmp_path / "runs"
+    write_run(runs / "swimmer-ppo", TrainConfig(env="mountaincar", num_seeds=2), {"greedy": {"mean": 1.0, "std": 1.0}})
+    args = script.Args(command="report", envs=("swimmer",), agents=("ppo",), runs_dir=runs, results_dir=tmp_path / "results")
+    with pytest.raises(SystemExit, match=r"^error: .*swimmer-ppo holds a run of mountaincar, ppo, not of swimmer, ppo as its name says"):
+        script.report(args)
+    assert not (tmp_path / "results").exists()
