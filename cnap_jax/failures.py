@@ -250,6 +250,10 @@ def _one_line_cache_warnings(previous: Callable) -> Callable:
         if not matched:
             return previous(message, category, filename, lineno, file, line)
         folder = jax.config.jax_compilation_cache_dir
+        if folder and Path(folder).exists() and not Path(folder).is_dir():
+            print(f"warning: {message}; the compilation cache {folder} is a file, not a folder, so no program is kept: "
+                  "name a folder (JAX_COMPILATION_CACHE_DIR), or unset it.", file=sys.stderr)
+            return None
         if matched.group(1) == "writing":
             print(f"warning: {message}; the run goes on, and the next one compiles this program again.", file=sys.stderr)
             return None

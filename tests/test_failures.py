@@ -189,6 +189,22 @@ def test_a_compilation_cache_entry_jax_cannot_read_or_write_is_one_line(capsys):
     assert [str(warning.message) for warning in others] == ["another library's warning"]
 
 
+def test_a_compilation_cache_that_is_a_file_is_named_as_such(tmp_path, capsys):
+    cache = tmp_path / "cache"
+    cache.write_text("")
+    message = "Error reading persistent compilation cache entry for 'jit_run_chunk': FileExistsError: [Errno 17] File exists"
+    previous = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    try:
+        with warnings.catch_warnings(), quiet_library_noise():
+            warnings.simplefilter("always")
+            warnings.warn_explicit(message, UserWarning, "jax/_src/compiler.py", 782)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", previous)
+    assert capsys.readouterr().err == (f"warning: {message}; the compilation cache {cache} is a file, not a folder, so no program "
+                                       "is kept: name a folder (JAX_COMPILATION_CACHE_DIR), or unset it.\n")
+
+
 def test_a_metrics_log_that_cannot_open_closes_the_checkpointer_and_is_one_sentence(tmp_path, capsys, monkeypatch):
     closed = []
     monkeypatch.setattr(training_run.RunCheckpointer, "close", lambda self: closed.append(self.directory))
