@@ -128,7 +128,6 @@ def _cnap_checks(agent: AgentConfig) -> list[Check]:
 def _network_checks(agent: AgentConfig) -> list[Check]:
     """The networks' init, planning ablation and widths are valid."""
     return [
-        # The ablation options of issue 25.
         (
             agent.policy_head_init in POLICY_HEAD_INITS,
             f"agent.policy_head_init must be one of {', '.join(POLICY_HEAD_INITS)}; got {agent.policy_head_init!r}.",

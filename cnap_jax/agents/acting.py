@@ -7,8 +7,7 @@ bins. `batched_apply` is its first step alone, for the forward passes that repla
 keys (the update) or need values only (the bootstrap).
 
 The caller splits its key into the agent's key and the sampling key: the training loop
-splits three ways and evaluation two, as they always have, so that results stay the same
-bit for bit.
+splits three ways and evaluation two; changing either changes every result bit for bit.
 """
 
 from __future__ import annotations

@@ -267,7 +267,7 @@ def execute_tree(processor_params: Any, node_latents: list[jax.Array], edge_late
 
 @dataclasses.dataclass(frozen=True)
 class CNAPAgent:
-    """CNAP behind the agent interface (`cnap_jax.networks.Agent`).
+    """CNAP behind the agent interface (`cnap_jax.agents.networks.Agent`).
 
     Attributes:
       network: the trainable network.

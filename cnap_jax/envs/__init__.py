@@ -12,7 +12,8 @@ accelerator.
 Environments (`ENV_NAMES`):
   mountaincar: gymnasium's MountainCarContinuous-v0, in plain JAX (`mountaincar.py`).
   swimmer: gymnasium's Swimmer-v5 on MuJoCo MJX (brax's swimmer refuses the mjx backend).
-  halfcheetah, humanoid, humanoidstandup, ant, hopper, walker2d: brax's envs, mjx backend.
+  halfcheetah, humanoid, humanoidstandup, ant, hopper, walker2d: brax's envs, mjx backend;
+  humanoidstandup with the solver brax's humanoid uses (`FAST_HUMANOID_SOLVER`), not its own.
   (The MuJoCo ones are in `mujoco_envs.py`, imported when one of them is first built: MuJoCo,
   MJX and brax take about a second to import, which MountainCar runs need not pay.)
   `register_env` adds an env of one's own for the rest of the process (a builder of its

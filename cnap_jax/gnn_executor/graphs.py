@@ -15,8 +15,9 @@ on that set normalized per (state, action):
 - ``erdos_renyi``: every (s, a) reaches every s' independently with probability
   ``edge_probability`` (directed, one draw per action); one uniformly drawn
   successor is always added, so no (s, a) is left without a successor.
-- ``binary``: the authors' bi-directional control graph: states on a line, two
-  actions, "left" to ``s - 1`` and "right" to ``s + 1``, staying put at the ends.
+- ``binary``: our CNAP-B graph, a bi-directional control line: states on a line, two
+  actions, "left" to ``s - 1`` and "right" to ``s + 1``, staying put at the ends
+  (the authors' CNAP-B graph is the depth-10 binary tree of the shipped ``cartpole_tree``).
   Each action has one successor, so these MDPs are deterministic.
 - ``line``, ``grid``, ``star``, ``tree``: every action may lead to any neighbour of
   ``s`` in a path graph, a 4-neighbour grid (rows of ``ceil(sqrt(num_states))``

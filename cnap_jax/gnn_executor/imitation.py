@@ -347,8 +347,8 @@ def summarize(metrics: dict) -> dict:
 def pretraining_keys(seed: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The keys of the executor's initialization, of its training data and of its held-out MDPs: `split(key(seed), 3)`.
 
-    Three apart: the held-out MDPs once had `fold_in(key(seed), 1)`, which is the training data's
-    key (`fold_in(k, i) == split(k, n)[i]`).
+    Split, not folded in: `fold_in(key(seed), 1)` for the held-out MDPs would be the training
+    data's key (`fold_in(k, i) == split(k, n)[i]`).
     """
     init_key, data_key, held_out_key = jax.random.split(jax.random.key(seed), 3)
     return init_key, data_key, held_out_key

@@ -23,7 +23,8 @@ from cnap_jax.training.loop import Trainer
 BYTES_PER_VALUE = 4
 """float32 and int32."""
 SCALARS_PER_TRANSITION = 10
-"""The agent key (2), log-probability, value, reward, termination, end of episode, return and length of a finished one, one diagnostic."""
+"""The agent key (2), log-probability, value, reward, termination, end of episode, return and length of a finished one, and one
+for the agent's diagnostics (CNAP records two, PPO none: a scalar off either way, against 2 x O + D more)."""
 
 
 def rollout_bytes(trainer: Trainer) -> int:

@@ -68,8 +68,8 @@ def pretrain_transition(
     Returns:
       The pre-trained parameters and the observation statistics of the random episodes.
     """
-    # Apart: the epochs' shuffles and the minibatch steps' chain drawn from one key gave the first minibatch's
-    # negatives the second epoch's shuffle key (jax.random.split(k, n)[:2] == split(k, 2)).
+    # Three keys: the epochs' shuffles and the minibatch steps' chain drawn from one key would give the first
+    # minibatch's negatives the second epoch's shuffle key (jax.random.split(k, n)[:2] == split(k, 2)).
     collect_key, shuffle_key, steps_key = jax.random.split(key, 3)
     obs, bins, next_obs = collect_random_transitions(collect_key, env, agent.num_bins)
     obs_stats = RunningMeanStd.create((obs.shape[-1],)).update(obs)
