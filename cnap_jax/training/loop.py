@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -263,6 +263,24 @@ def train_iteration(
     return new_state, metrics
 
 
+class InitKeys(NamedTuple):
+    """The keys a seed's train state starts from, split from its key by `init_keys`."""
+
+    params: jax.Array
+    """The agent's parameters."""
+    env: jax.Array
+    """The envs' first reset."""
+    run: jax.Array
+    """`TrainState.key`, which the updates split."""
+    pretrain: jax.Array
+    """CNAP's transition pre-training."""
+
+
+def init_keys(key: jax.Array) -> InitKeys:
+    """`split(key, 4)` by name: `Trainer.init` and `Trainer.pretrained` both draw from it, so that the latter pre-trains what the former would."""
+    return InitKeys(*jax.random.split(key, 4))
+
+
 @dataclasses.dataclass(frozen=True)
 class Trainer:
     """The pure functions of one configuration's training program (jit or vmap them; nothing is compiled here).
@@ -299,8 +317,8 @@ class Trainer:
         """
         if self.pretrain_env is None:
             raise ConfigError("pretrained() needs CNAP with agent.pretrain_episodes > 0.")
-        params_key, _, _, pretrain_key = jax.random.split(key, 4)
-        return self._pretrain(self.agent.init(params_key, self.env.observation_size), pretrain_key)
+        keys = init_keys(key)
+        return self._pretrain(self.agent.init(keys.params, self.env.observation_size), keys.pretrain)
 
     def _pretrain(self, params: Params, pretrain_key: jax.Array) -> PretrainedTransition:
         params, obs_stats = pretrain_transition(self.agent, params, pretrain_key, env=self.pretrain_env, config=self.config)
@@ -323,12 +341,12 @@ class Trainer:
             if len(self.config.agent.samplers) > 1:
                 raise ConfigError("the config trains several samplers as lanes: use init_seeds / train_seeds, or pass the seed's lane.")
             lane = 0
-        params_key, env_key, run_key, pretrain_key = jax.random.split(key, 4)
-        params = self.agent.init(params_key, self.env.observation_size, lane)
-        env_state = self.env.reset(env_key)
+        keys = init_keys(key)
+        params = self.agent.init(keys.params, self.env.observation_size, lane)
+        env_state = self.env.reset(keys.env)
         obs_stats = RunningMeanStd.create((self.env.observation_size,))
         if self.pretrain_env is not None:
-            pretrained = pretrained if pretrained is not None else self._pretrain(params, pretrain_key)
+            pretrained = pretrained if pretrained is not None else self._pretrain(params, keys.pretrain)
             params = {**params, "params": {**params["params"], **pretrained.modules}}
             obs_stats = pretrained.obs_stats
         if self.config.normalization.observations:
@@ -339,7 +357,7 @@ class Trainer:
             obs_stats=obs_stats,
             reward_scaler=RewardScaler.create(self.env.num_envs),
             env_state=env_state,
-            key=run_key,
+            key=keys.run,
             update=jnp.zeros((), jnp.int32),
         )
 
