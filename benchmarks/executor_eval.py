@@ -26,7 +26,7 @@ import tyro
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.graphs import BINARY_NUM_ACTIONS, GRAPH_TYPES
 from cnap_jax.gnn_executor.imitation import evaluate, sample_graphs, summarize
-from cnap_jax.gnn_executor.processor import restore_executor
+from cnap_jax.gnn_executor.storage import restore_executor
 
 SIZES = ((20, 5), (50, 10), (100, 20))
 

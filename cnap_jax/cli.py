@@ -44,7 +44,7 @@ from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import ENVS, MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset, presets_env
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
-from cnap_jax.gnn_executor.processor import ExecutorLoadError
+from cnap_jax.gnn_executor.storage import ExecutorLoadError
 from cnap_jax.progress import COMPILATION_CACHE_FOLDER, use_compilation_cache
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.run_lock import LOCK_FILE, RunLocked

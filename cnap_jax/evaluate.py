@@ -25,7 +25,7 @@ import tyro  # noqa: E402
 from cnap_jax.config import ConfigError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
 from cnap_jax.failures import check_writable_file, exit_process, quiet_library_noise, report  # noqa: E402
-from cnap_jax.gnn_executor.processor import ExecutorLoadError  # noqa: E402
+from cnap_jax.gnn_executor.storage import ExecutorLoadError  # noqa: E402
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402
 from cnap_jax.runs.trained import TrainedRun, eval_keys, load_run, record_seed_episode  # noqa: E402
 from cnap_jax.training.checkpoints import CheckpointError  # noqa: E402

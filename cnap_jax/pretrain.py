@@ -29,7 +29,7 @@ import tyro
 from cnap_jax.config import ConfigError
 from cnap_jax.failures import check_writable_folder, exit_process, quiet_library_noise, report
 from cnap_jax.gnn_executor.imitation import HELD_OUT_KEY, PretrainConfig, evaluate, held_out_graphs, summarize, train
-from cnap_jax.gnn_executor.processor import CHECKPOINT_DIR, MANIFEST_FILE, ExecutorLoadError, restore_executor, save_executor
+from cnap_jax.gnn_executor.storage import CHECKPOINT_DIR, MANIFEST_FILE, ExecutorLoadError, restore_executor, save_executor
 
 
 class Diverged(RuntimeError):

@@ -27,7 +27,7 @@ from cnap_jax.config import (
     unknown_env_sentence,
 )
 from cnap_jax.executors import SHIPPED_EXECUTORS
-from cnap_jax.gnn_executor.processor import MANIFEST_FILE
+from cnap_jax.gnn_executor.storage import MANIFEST_FILE
 
 Check = tuple[bool, str]
 """A condition a valid configuration meets, and the sentence that says which field breaks it."""

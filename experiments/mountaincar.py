@@ -35,7 +35,7 @@ import tyro
 from cnap_jax.config import TrainConfig, preset
 from cnap_jax.envs import make_env
 from cnap_jax.failures import check_script_arguments, exit_process, write_atomically
-from cnap_jax.gnn_executor.processor import ExecutorLoadError
+from cnap_jax.gnn_executor.storage import ExecutorLoadError
 from cnap_jax.progress import PhaseSeconds, use_compilation_cache
 from cnap_jax.runs.episodes import evaluate_seeds
 from cnap_jax.runs.provenance import code_version

@@ -11,7 +11,7 @@ import pytest
 
 from cnap_jax.cli import main
 from cnap_jax.config import ENVS, PRESETS, preset
-from cnap_jax.gnn_executor.processor import ExecutorLoadError
+from cnap_jax.gnn_executor.storage import ExecutorLoadError
 from cnap_jax.runs.trained import abstract_train_state, load_policy, load_run
 from cnap_jax.training import checkpoints
 from cnap_jax.training.checkpoints import (

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from cnap_jax import cli, evaluate
-from cnap_jax.gnn_executor.processor import default_executor_root
+from cnap_jax.gnn_executor.storage import default_executor_root
 from tiny_runs import TINY_ARGS, problem_lines
 
 

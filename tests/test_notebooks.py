@@ -7,7 +7,8 @@ import pytest
 nbformat = pytest.importorskip("nbformat", reason="notebook tests need the notebooks extra")
 nbclient = pytest.importorskip("nbclient", reason="notebook tests need the notebooks extra")
 
-from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, default_executor_root  # noqa: E402
+from cnap_jax.executors import SHIPPED_EXECUTORS  # noqa: E402
+from cnap_jax.gnn_executor.storage import default_executor_root  # noqa: E402
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 needs_shipped_executors = pytest.mark.skipif(

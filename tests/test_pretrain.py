@@ -13,8 +13,10 @@ import numpy as np
 import pytest
 
 from cnap_jax.config import ConfigError
+from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.imitation import PretrainConfig, evaluate, held_out_graphs, summarize
-from cnap_jax.gnn_executor.processor import SHIPPED_EXECUTORS, init_executor, load_executor, restore_executor, save_executor
+from cnap_jax.gnn_executor.processor import init_executor
+from cnap_jax.gnn_executor.storage import load_executor, restore_executor, save_executor
 from cnap_jax.gnn_executor.value_iteration import value_iteration
 from cnap_jax.pretrain import command, main
 

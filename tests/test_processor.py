@@ -10,20 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cnap_jax.gnn_executor import processor as processor_module
+from cnap_jax.executors import SHIPPED_EXECUTORS
+from cnap_jax.gnn_executor import storage as storage_module
 from cnap_jax.gnn_executor.graphs import dense_transitions, generate_mdp, graph_from_dense
-from cnap_jax.gnn_executor.processor import (
-    SHIPPED_EXECUTORS,
-    Executor,
-    ExecutorLoadError,
-    Processor,
-    init_executor,
-    load_executor,
-    processor_params_of,
-    restore_executor,
-    save_executor,
-    tree_step,
-)
+from cnap_jax.gnn_executor.processor import Executor, Processor, init_executor, processor_params_of, tree_step
+from cnap_jax.gnn_executor.storage import ExecutorLoadError, load_executor, restore_executor, save_executor
 
 HIDDEN = 8
 
@@ -139,20 +130,20 @@ def test_save_and_load_round_trip(tmp_path):
 def test_a_save_stopped_midway_keeps_the_old_executor(tmp_path, monkeypatch):
     old, new = init_executor(jax.random.key(10), HIDDEN), init_executor(jax.random.key(11), HIDDEN)
     save_executor(tmp_path / "mine", old, {"hidden": HIDDEN, "version": "old"})
-    real_save = processor_module.ocp.StandardCheckpointer.save
+    real_save = storage_module.ocp.StandardCheckpointer.save
 
     def save_then_interrupt(checkpointer, path, params, **kwargs):
         real_save(checkpointer, path, params, **kwargs)
         raise KeyboardInterrupt  # Ctrl-C after the new checkpoint, before the manifest.
 
-    monkeypatch.setattr(processor_module.ocp.StandardCheckpointer, "save", save_then_interrupt)
+    monkeypatch.setattr(storage_module.ocp.StandardCheckpointer, "save", save_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         save_executor(tmp_path / "mine", new, {"hidden": HIDDEN, "version": "new"})
     restored, manifest = restore_executor("mine", root=tmp_path)
     assert manifest["version"] == "old"
     jax.tree_util.tree_map(np.testing.assert_array_equal, restored, old)
 
-    monkeypatch.setattr(processor_module.ocp.StandardCheckpointer, "save", real_save)
+    monkeypatch.setattr(storage_module.ocp.StandardCheckpointer, "save", real_save)
     save_executor(tmp_path / "mine", new, {"hidden": HIDDEN, "version": "new"})
     restored, manifest = restore_executor("mine", root=tmp_path)
     assert manifest["version"] == "new"
@@ -181,7 +172,7 @@ def test_a_ctrl_c_during_the_renames_arrives_once_the_new_executor_is_in_place(t
 
 
 def test_a_corrupt_shipped_executor_is_rebuilt_where_it_is_read(tmp_path, monkeypatch):
-    monkeypatch.setattr(processor_module, "default_executor_root", lambda: tmp_path)
+    monkeypatch.setattr(storage_module, "default_executor_root", lambda: tmp_path)
     with pytest.raises(ExecutorLoadError, match=f"--out {tmp_path / 'binary'}`"):
         load_executor("binary")
 

@@ -19,7 +19,7 @@ from cnap_jax.agents.samplers import SAMPLERS, tree_width
 from cnap_jax.config import AgentConfig, ConfigError, TrainConfig
 from cnap_jax.executors import SHIPPED_EXECUTORS, pretrain_command
 from cnap_jax.gnn_executor.imitation import GraphName, PretrainConfig
-from cnap_jax.gnn_executor.processor import MANIFEST_FILE, default_executor_root
+from cnap_jax.gnn_executor.storage import MANIFEST_FILE, default_executor_root
 from cnap_jax.runs.curves import paper_label
 from cnap_jax.validation import validate
 

@@ -11,7 +11,7 @@ from cnap_jax.agents.networks import Agent, BaselineAgent
 from cnap_jax.agents.samplers import SAMPLERS, tree_width
 from cnap_jax.config import ConfigError, TrainConfig
 from cnap_jax.executors import SHIPPED_EXECUTORS
-from cnap_jax.gnn_executor.processor import default_executor_root, load_executor, params_sha256
+from cnap_jax.gnn_executor.storage import default_executor_root, load_executor, params_sha256
 
 
 def make_agent(config: TrainConfig, action_dim: int) -> Agent:

@@ -34,7 +34,7 @@ import orbax.checkpoint as ocp
 
 from cnap_jax.config import TrainConfig
 from cnap_jax.failures import WriteFailed, first_line
-from cnap_jax.gnn_executor.processor import ExecutorLoadError, params_sha256
+from cnap_jax.gnn_executor.storage import ExecutorLoadError, params_sha256
 from cnap_jax.training.parallel import to_host
 
 CHECKPOINT_DIR = "checkpoints"
