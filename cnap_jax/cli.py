@@ -43,7 +43,7 @@ import tyro
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import ENVS, MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset, presets_env
 from cnap_jax.executors import SHIPPED_EXECUTORS
-from cnap_jax.failures import check_writable_folder, quiet_library_noise, report
+from cnap_jax.failures import Terminated, check_writable_folder, quiet_library_noise, report, sigterm_raises
 from cnap_jax.gnn_executor.storage import ExecutorLoadError
 from cnap_jax.progress import COMPILATION_CACHE_FOLDER, use_compilation_cache
 from cnap_jax.runs.folder import RunFolder
@@ -361,7 +361,7 @@ def _train_locked(args: TrainArgs, run_dir: Path) -> int:
         return stopped.exit_code
     except BaseException as error:
         folder = RunFolder(run_dir)
-        kept_after = -1 if isinstance(error, KeyboardInterrupt) else 0
+        kept_after = -1 if isinstance(error, (KeyboardInterrupt, Terminated)) else 0
         if is_writer() and resume is None and not folder.has_checkpoint(after=kept_after):
             folder.remove()
         raise
@@ -452,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(TrainArgs, args=argv, prog="python -m cnap_jax.train")
     initialize_distributed()
     run_dir = args.resume
-    with quiet_library_noise(args.debug):
+    with quiet_library_noise(args.debug), sigterm_raises():
         try:
             run_dir = check_arguments(args)
             with contextlib.ExitStack() as held:
@@ -463,10 +463,11 @@ def main(argv: list[str] | None = None) -> int:
         except (ConfigError, CheckpointError, MetricsLogDamaged, RunLocked, ExecutorLoadError, OtherProcessFailed) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
-        except KeyboardInterrupt:
+        except (KeyboardInterrupt, Terminated) as stop:
             kept = run_dir is not None and RunFolder(run_dir).has_checkpoint()
-            print("interrupted; " + (f"continue from the newest checkpoint with: {RESUME_COMMAND} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
-            return 128 + signal.SIGINT
+            stopped = "interrupted" if isinstance(stop, KeyboardInterrupt) else "stopped by SIGTERM"
+            print(f"{stopped}; " + (f"continue from the newest checkpoint with: {RESUME_COMMAND} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
+            return 128 + (signal.SIGINT if isinstance(stop, KeyboardInterrupt) else signal.SIGTERM)
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             if run_dir is not None and RunFolder(run_dir).has_checkpoint():
                 hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {RESUME_COMMAND} {run_dir}"

@@ -24,7 +24,7 @@ import tyro  # noqa: E402
 
 from cnap_jax.config import ConfigError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
-from cnap_jax.failures import check_writable_file, exit_process, quiet_library_noise, report  # noqa: E402
+from cnap_jax.failures import Terminated, check_writable_file, exit_process, quiet_library_noise, report, sigterm_raises  # noqa: E402
 from cnap_jax.gnn_executor.storage import ExecutorLoadError  # noqa: E402
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402
 from cnap_jax.runs.trained import TrainedRun, eval_keys, load_run, record_seed_episode  # noqa: E402
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    with quiet_library_noise(args.debug):
+    with quiet_library_noise(args.debug), sigterm_raises():
         try:
             evaluate_run(args)
         except (CheckpointError, ConfigError, ExecutorLoadError) as error:
@@ -123,9 +123,10 @@ def main(argv: list[str] | None = None) -> int:
         except rendering.RenderingUnavailable as error:
             print(f"error: {error}", file=sys.stderr)
             return 3
-        except KeyboardInterrupt:
-            print("interrupted; the evaluation writes nothing but what it prints, and the run folder is as it was.", file=sys.stderr)
-            return 128 + signal.SIGINT
+        except (KeyboardInterrupt, Terminated) as stop:
+            stopped = "interrupted" if isinstance(stop, KeyboardInterrupt) else "stopped by SIGTERM"
+            print(f"{stopped}; the evaluation writes nothing but what it prints, and the run folder is as it was.", file=sys.stderr)
+            return 128 + (signal.SIGINT if isinstance(stop, KeyboardInterrupt) else signal.SIGTERM)
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             return report(error, args.debug)
     return 0

@@ -147,6 +147,35 @@ def write_atomically(path: Path, text: str) -> None:
     os.replace(temporary, path)
 
 
+class Terminated(BaseException):
+    """SIGTERM arrived (`sigterm_raises`): the command ends as Ctrl-C ends it, with its sentence.
+
+    A BaseException, as KeyboardInterrupt is, so that no `except Exception` on the way turns it into another failure.
+    """
+
+
+def _raise_terminated(signal_number: int, frame: object) -> None:
+    raise Terminated
+
+
+@contextlib.contextmanager
+def sigterm_raises() -> Iterator[None]:
+    """SIGTERM raises `Terminated` in the main thread during the block, as Ctrl-C raises KeyboardInterrupt.
+
+    A job scheduler stops a command with SIGTERM: the command then ends in its one sentence (and
+    exit code 143) instead of dying without a word. Training's own handler (`stop_requests`)
+    takes SIGTERM over while it trains. Off the main thread the block runs as it is.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 @contextlib.contextmanager
 def signals_held_back() -> Iterator[None]:
     """Holds back Ctrl-C and SIGTERM during the block, then delivers the first that came, so that the block is never cut short.

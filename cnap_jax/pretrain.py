@@ -16,7 +16,6 @@ import platform
 import shlex
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Annotated, NoReturn
@@ -27,7 +26,7 @@ import numpy as np
 import tyro
 
 from cnap_jax.config import ConfigError
-from cnap_jax.failures import check_writable_folder, exit_process, quiet_library_noise, report
+from cnap_jax.failures import Terminated, check_writable_folder, exit_process, quiet_library_noise, report, sigterm_raises
 from cnap_jax.gnn_executor.imitation import HELD_OUT_KEY, PretrainConfig, evaluate, held_out_graphs, summarize, train
 from cnap_jax.gnn_executor.storage import CHECKPOINT_DIR, MANIFEST_FILE, ExecutorLoadError, restore_executor, save_executor
 
@@ -126,14 +125,6 @@ def _manifest_text(directory: Path) -> str | None:
         return None
 
 
-class Terminated(Exception):
-    """SIGTERM arrived: the pretraining ends as Ctrl-C ends it, with its sentence."""
-
-
-def _raise_terminated(signal_number: int, frame: object) -> None:
-    raise Terminated
-
-
 def command(argv: list[str] | None = None) -> int:
     """The `cnap-pretrain` command: `main` with the settings of the command line; returns the exit code."""
     try:
@@ -142,10 +133,8 @@ def command(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 2
     config = args.config
-    in_main_thread = threading.current_thread() is threading.main_thread()  # Only it may set signal handlers.
-    previous_handler = signal.signal(signal.SIGTERM, _raise_terminated) if in_main_thread else None
     manifest_before = _manifest_text(config.out_dir)
-    with quiet_library_noise():
+    with quiet_library_noise(), sigterm_raises():
         try:
             check_writable_folder(config.out_dir)
             if not args.replace:
@@ -168,9 +157,6 @@ def command(argv: list[str] | None = None) -> int:
             return 128 + (signal.SIGINT if isinstance(stop, KeyboardInterrupt) else signal.SIGTERM)
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             return report(error, debug=False)
-        finally:
-            if in_main_thread:
-                signal.signal(signal.SIGTERM, previous_handler)
     return 0
 
 

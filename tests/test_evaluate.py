@@ -1,9 +1,12 @@
 """`python -m cnap_jax.evaluate`: it reproduces the run's evaluation, draws frames and videos, falls back and warns in one line."""
 
 import json
+import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import matplotlib.image
 import numpy as np
@@ -11,6 +14,7 @@ import pytest
 
 from cnap_jax import cli, evaluate
 from cnap_jax.gnn_executor.storage import default_executor_root
+from cnap_jax.runs import training_run
 from tiny_runs import TINY_ARGS, problem_lines
 
 
@@ -178,3 +182,33 @@ def test_evaluate_refuses_sizes_below_one_before_evaluating(tmp_path, flag, caps
     assert evaluate.main([str(tmp_path), flag, "0"]) == 2
     captured = capsys.readouterr()
     assert captured.err == f"error: {flag[2:]} must be positive; got 0.\n" and captured.out == ""
+
+
+def test_sigterm_during_the_evaluation_is_one_sentence(reference_run, monkeypatch, capsys):
+    def terminated(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # The handler raises before this ends.
+
+    monkeypatch.setattr(evaluate, "evaluate_seeds", terminated)
+    previous_handler = signal.getsignal(signal.SIGTERM)
+    capsys.readouterr()
+    assert evaluate.main([str(reference_run.run_dir), "--episodes", "2"]) == 143
+    assert capsys.readouterr().err.endswith(
+        "stopped by SIGTERM; the evaluation writes nothing but what it prints, and the run folder is as it was.\n"
+    )
+    assert signal.getsignal(signal.SIGTERM) is previous_handler
+
+
+def test_sigterm_during_the_training_command_s_evaluation_names_the_resume_command(tmp_path, monkeypatch, capsys):
+    def terminated(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)
+
+    monkeypatch.setattr(training_run, "evaluate_seeds", terminated)
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 143
+    assert capsys.readouterr().err.endswith(
+        f"stopped by SIGTERM; continue from the newest checkpoint with: python -m cnap_jax.train --resume {tmp_path / 'run'}\n"
+    )
+    assert not (tmp_path / "run" / "eval.json").exists()
+    monkeypatch.undo()
+    assert cli.main(["--resume", str(tmp_path / "run")]) == 0, "the run's checkpoints stay: --resume evaluates it"
