@@ -7,6 +7,8 @@ stops there with a `ConfigError` of one sentence naming the field.
 from __future__ import annotations
 
 import dataclasses
+import sys
+from collections.abc import Callable
 
 import numpy as np
 
@@ -46,6 +48,22 @@ def unknown_env_sentence(env: str) -> str:
 
 class ConfigError(ValueError):
     """A configuration value is invalid; the message names the field in one sentence."""
+
+
+class ScriptRefusal(SystemExit):
+    """A script of `experiments/` refuses its settings or files, in one sentence; `run_script` ends with it and exit code 2."""
+
+    def __init__(self, message: str):
+        super().__init__(f"error: {message}")
+
+
+def run_script(main: Callable[[], object]) -> None:
+    """Runs a script's `main()`; a ScriptRefusal prints its line and exits with 2, as the commands' refusals do."""
+    try:
+        main()
+    except ScriptRefusal as refusal:
+        print(refusal, file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -28,7 +28,7 @@ from typing import NoReturn
 
 import jax
 
-from cnap_jax.config import ConfigError
+from cnap_jax.config import ConfigError, ScriptRefusal
 
 OUT_OF_MEMORY_ADVICE = "lower --num-envs, --unroll-length or --seeds (or --minibatches' minibatch size by raising --minibatches)"
 
@@ -95,12 +95,12 @@ def check_script_arguments(positive: dict[str, float | None], folders: dict[str,
     """
     for flag, value in positive.items():
         if value is not None and value < 1:
-            raise SystemExit(f"error: {flag} must be positive; got {value}.")
+            raise ScriptRefusal(f"{flag} must be positive; got {value}.")
     for flag, folder in folders.items():
         try:
             check_writable_folder(folder, flag)
         except ConfigError as error:
-            raise SystemExit(f"error: {error}") from None
+            raise ScriptRefusal(str(error)) from None
 
 
 def check_writable_folder(out: Path, flag: str = "--out", given: Path | None = None) -> None:

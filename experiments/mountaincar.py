@@ -32,7 +32,7 @@ import jax
 import numpy as np
 import tyro
 
-from cnap_jax.config import TrainConfig, preset
+from cnap_jax.config import ScriptRefusal, TrainConfig, preset, run_script
 from cnap_jax.envs import make_env
 from cnap_jax.failures import check_script_arguments, exit_process, write_atomically
 from cnap_jax.gnn_executor.storage import ExecutorLoadError
@@ -325,7 +325,7 @@ def load_store(results_dir: Path) -> tuple[dict, dict[str, Row]]:
         saved = json.loads(store.read_text())
         return saved["settings"], {key: Row(**row) for key, row in saved["rows"].items()}
     except (ValueError, KeyError, TypeError, AttributeError) as error:  # Truncated, edited, or of another script's version.
-        raise SystemExit(f"error: {store} does not read as this script's store of rows ({type(error).__name__}: {error}); "
+        raise ScriptRefusal(f"{store} does not read as this script's store of rows ({type(error).__name__}: {error}); "
                          "restore it (git checkout, if it is committed) or choose another --results-dir.") from None
 
 
@@ -336,7 +336,7 @@ def run_measure(args: Measure) -> None:
     settings = dataclasses.asdict(Settings(args.seeds, args.eval_episodes, args.seed))
     saved_settings, rows = load_store(args.results_dir)
     if saved_settings and saved_settings != settings:
-        raise SystemExit(f"error: {store} holds rows measured with {saved_settings}, not {settings}; choose another --results-dir.")
+        raise ScriptRefusal(f"{store} holds rows measured with {saved_settings}, not {settings}; choose another --results-dir.")
     if args.compilation_cache is not None:
         use_compilation_cache(args.compilation_cache)
     pretrained: dict[tuple, PretrainedTransition] = {}
@@ -387,9 +387,9 @@ def write_report(args: Report) -> None:
 
     settings, rows = load_store(args.results_dir)
     if not rows:
-        raise SystemExit(f"error: no rows in {args.results_dir / 'mountaincar_rows.json'}; run `measure` first.")
+        raise ScriptRefusal(f"no rows in {args.results_dir / 'mountaincar_rows.json'}; run `measure` first.")
     if settings["seeds"] < 2:
-        raise SystemExit(f"error: {args.results_dir / 'mountaincar_rows.json'} holds rows of 1 seed; the intervals need 2 or more: "
+        raise ScriptRefusal(f"{args.results_dir / 'mountaincar_rows.json'} holds rows of 1 seed; the intervals need 2 or more: "
                          "measure into another --results-dir with --seeds 2 or more.")
     seeds = {key: np.asarray(row.seed_means) for key, row in rows.items()}
 
@@ -494,7 +494,7 @@ def main(command: Measure | Report) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Union[  # noqa: UP007 (tyro reads the subcommands from a Union)
+    run_script(lambda: main(tyro.cli(Union[  # noqa: UP007 (tyro reads the subcommands from a Union)
         Annotated[Measure, tyro.conf.subcommand("measure")],
         Annotated[Report, tyro.conf.subcommand("report")],
-    ]))
+    ])))

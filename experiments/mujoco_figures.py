@@ -43,6 +43,8 @@ from typing import Any, Literal
 import numpy as np
 import tyro
 
+from cnap_jax.config import ScriptRefusal, run_script
+
 EXPERIMENTS = Path(__file__).parent
 RESULTS = EXPERIMENTS / "results"
 FIGURES = {4: ("swimmer", "halfcheetah"), 5: ("humanoid", "humanoidstandup")}
@@ -111,11 +113,11 @@ def selected_agents(args: Args) -> list[tuple[str, str]]:
     envs = [env for figure in args.figures for env in FIGURES[figure]]
     unknown = set(args.envs) - set(envs)
     if unknown:
-        raise SystemExit(f"error: --envs {sorted(unknown)} are not in figures {args.figures} ({', '.join(envs)}).")
+        raise ScriptRefusal(f"--envs {sorted(unknown)} are not in figures {args.figures} ({', '.join(envs)}).")
     agents = dict.fromkeys(agent for env in envs if not args.envs or env in args.envs for agent in agents_of(env))
     unknown = set(args.agents) - set(agents)
     if unknown:
-        raise SystemExit(f"error: --agents {sorted(unknown)} are not among the selected envs' agents ({', '.join(agents)}).")
+        raise ScriptRefusal(f"--agents {sorted(unknown)} are not among the selected envs' agents ({', '.join(agents)}).")
     return [(env, agent) for env in envs if not args.envs or env in args.envs for agent in agents_of(env)
             if not args.agents or agent in args.agents]
 
@@ -150,7 +152,7 @@ def train_command(args: Args, env: str, agent: str) -> list[str] | None:
     if agent == LANES and folder.config_path.exists():
         trained = read_or_exit(folder.config_path, folder.read_config).agent.lane_samplers
         if trained != lane_samplers(args, env):
-            raise SystemExit(f"error: {run_dir} trains the samplers {trained}, not {lane_samplers(args, env)}; "
+            raise ScriptRefusal(f"{run_dir} trains the samplers {trained}, not {lane_samplers(args, env)}; "
                              "select those, or move the folder away.")
     if folder.is_evaluated():
         return None
@@ -159,7 +161,7 @@ def train_command(args: Args, env: str, agent: str) -> list[str] | None:
         return command + ["--resume", str(run_dir)]
     # A run stopped before its first checkpoint has nothing to resume: the CLI starts it anew under its name.
     if ROLLOUT_TRANSITIONS % args.num_envs:
-        raise SystemExit(f"error: --num-envs must divide {ROLLOUT_TRANSITIONS}; got {args.num_envs}.")
+        raise ScriptRefusal(f"--num-envs must divide {ROLLOUT_TRANSITIONS}; got {args.num_envs}.")
     command += [
         "--env", env, "--preset", "paper", "--seeds", str(args.seeds), "--total-steps", str(args.total_steps),
         "--num-envs", str(args.num_envs), "--unroll-length", str(ROLLOUT_TRANSITIONS // args.num_envs),
@@ -352,7 +354,7 @@ def read_or_exit(path: Path, read: Callable[[], Any]) -> Any:
     try:
         return read_run_file(path, read)
     except ValueError as error:
-        raise SystemExit(f"error: {error} Mend or move aside {path}, then run the command again.") from None
+        raise ScriptRefusal(f"{error} Mend or move aside {path}, then run the command again.") from None
 
 
 def wall_seconds(runs_dir: Path, name: str) -> float:
@@ -376,7 +378,7 @@ def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     config = read_or_exit(folder.config_path, folder.read_config)
     trained = LANES if config.agent.lane_samplers else "ppo" if config.agent.kind == "ppo" else config.agent.sampler
     if (config.env, trained) != (env, agent):
-        raise SystemExit(f"error: {folder.path} holds a run of {config.env}, {trained}, not of {env}, {agent} as its name says; "
+        raise ScriptRefusal(f"{folder.path} holds a run of {config.env}, {trained}, not of {env}, {agent} as its name says; "
                          "move it aside, then run the command again.")
     metrics = read_or_exit(folder.metrics_path, folder.read_metrics)
     if not metrics["update"].size:
@@ -421,11 +423,11 @@ def report(args: Args) -> None:
 
     found = selected_curves(args)
     if not found:
-        raise SystemExit(f"error: no run folder under {args.runs_dir} holds a logged update of the selected agents; nothing was written.")
+        raise ScriptRefusal(f"no run folder under {args.runs_dir} holds a logged update of the selected agents; nothing was written.")
     earlier = args.results_dir / "mujoco_curves.csv"
     if earlier.is_file() and not args.replace and (lost := sorted(curve_keys(earlier) - set(found))):
-        raise SystemExit(
-            f"error: {earlier} holds curves that no run folder under {args.runs_dir} holds ({', '.join(map('/'.join, lost))}); "
+        raise ScriptRefusal(
+            f"{earlier} holds curves that no run folder under {args.runs_dir} holds ({', '.join(map('/'.join, lost))}); "
             "writing it would lose them, so nothing was written. Give another --results-dir (`figure --curves` draws both), "
             "or pass --replace."
         )
@@ -503,13 +505,13 @@ def improvement(args: Args) -> None:
     from cnap_jax.failures import write_atomically
 
     if not args.curves:
-        raise SystemExit("error: improvement needs --curves, the mujoco_curves.csv files to compare.")
+        raise ScriptRefusal("improvement needs --curves, the mujoco_curves.csv files to compare.")
     args.results_dir.mkdir(parents=True, exist_ok=True)
     sources = ", ".join(f"`{path}`" for path in args.curves)
     lines = ["# MuJoCo (Figures 4 and 5): CNAP against PPO", "", f"From {sources}.", ""]
     curves = read_curves(args.curves, selected_agents(args))
     if not any(agent != "ppo" and (env, "ppo") in curves for env, agent in curves):
-        raise SystemExit(f"error: {', '.join(map(str, args.curves))} hold no CNAP curve beside PPO's of the selected envs; nothing was written.")
+        raise ScriptRefusal(f"{', '.join(map(str, args.curves))} hold no CNAP curve beside PPO's of the selected envs; nothing was written.")
     lines += improvement_lines(curves)
     path = args.results_dir / "mujoco_improvement.md"
     write_atomically(path, "\n".join(lines) + "\n")
@@ -531,14 +533,14 @@ def read_curves(paths: tuple[Path, ...], selected: list[tuple[str, str]]) -> dic
     """The selected (env, agent) curves of `mujoco_curves.csv` files: env steps `[U]` and returns `[S, U]` (NaN: no episode ended)."""
     missing = [str(path) for path in paths if not path.is_file()]
     if missing:
-        raise SystemExit(f"error: --curves {' '.join(missing)}: no such file; name the mujoco_curves.csv of earlier reports.")
+        raise ScriptRefusal(f"--curves {' '.join(missing)}: no such file; name the mujoco_curves.csv of earlier reports.")
     rows: dict[tuple[str, str], dict[int, dict[int, tuple[int, float]]]] = {}
     for path in paths:
         with path.open(newline="") as file:
             by_run = {}
             reader = csv.DictReader(file)
             if not set(CURVE_COLUMNS) <= set(reader.fieldnames or ()):
-                raise SystemExit(f"error: --curves {path} is not a report's mujoco_curves.csv: it lacks the columns "
+                raise ScriptRefusal(f"--curves {path} is not a report's mujoco_curves.csv: it lacks the columns "
                                  f"{', '.join(sorted(set(CURVE_COLUMNS) - set(reader.fieldnames or ())))}.")
             for row in reader:
                 seeds = by_run.setdefault((row["env"], row["agent"]), {})
@@ -558,7 +560,7 @@ def read_curves(paths: tuple[Path, ...], selected: list[tuple[str, str]]) -> dic
 def figures_from_curves(args: Args) -> None:
     """Draws the figures from the curves CSVs of earlier reports (`--curves`)."""
     if not args.curves:
-        raise SystemExit("error: figure needs --curves, the mujoco_curves.csv files to draw.")
+        raise ScriptRefusal("figure needs --curves, the mujoco_curves.csv files to draw.")
     args.results_dir.mkdir(parents=True, exist_ok=True)
     draw_figures(read_curves(args.curves, selected_agents(args)), args.results_dir)
 
@@ -653,4 +655,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    run_script(lambda: main(tyro.cli(Args)))

@@ -40,7 +40,7 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from cnap_jax.config import preset
+from cnap_jax.config import ScriptRefusal, preset, run_script
 from cnap_jax.failures import check_script_arguments, write_atomically
 from cnap_jax.runs.folder import RunFolder
 from cnap_jax.runs.provenance import code_version
@@ -230,7 +230,7 @@ def train_brax(args: Args) -> None:
     batch = args.num_envs * args.unroll_length
     brax_batch, remainder = divmod(batch, BRAX_SETTINGS["unroll_length"] * BRAX_SETTINGS["num_minibatches"])
     if remainder or brax_batch * BRAX_SETTINGS["num_minibatches"] % args.num_envs:
-        raise SystemExit(f"error: num_envs x unroll_length ({batch}) must split into Brax's 32 minibatches of unrolls of 10 "
+        raise ScriptRefusal(f"num_envs x unroll_length ({batch}) must split into Brax's 32 minibatches of unrolls of 10 "
                          "over whole rollouts of every env.")
     updates = updates_of(args, env)
     evals = max(d for d in range(1, BRAX_EVALS + 1) if updates % d == 0)
@@ -519,7 +519,7 @@ def report(args: Args) -> None:
             if series is not None:
                 found[env, agent] = series
     if not found:
-        raise SystemExit(f"error: {args.runs_dir} holds no run or Brax result of the selected envs and agents; nothing was written.")
+        raise ScriptRefusal(f"{args.runs_dir} holds no run or Brax result of the selected envs and agents; nothing was written.")
     lines = [
         "# CNAP in the massively parallel regime: ours and Brax's PPO on one GPU", "",
         f"Runs from `{shown_path(args.runs_dir)}`. Our agents: the `fast` preset ({args.num_envs} envs x {args.unroll_length} steps per "
@@ -596,7 +596,7 @@ def draw(found: dict[tuple[str, str], Series], path: Path) -> None:
 def main(args: Args) -> None:
     for field, given, known in (("envs", args.envs, ENVS), ("agents", args.agents, AGENTS)):
         if set(given) - set(known):
-            raise SystemExit(f"error: --{field} {sorted(set(given) - set(known))} are not among {', '.join(known)}.")
+            raise ScriptRefusal(f"--{field} {sorted(set(given) - set(known))} are not among {', '.join(known)}.")
     check_script_arguments(
         {"--seeds": args.seeds, "--total-steps": args.total_steps, "--num-envs": args.num_envs, "--unroll-length": args.unroll_length,
          "--eval-episodes": args.eval_episodes, "--checkpoint-every": args.checkpoint_every},
@@ -606,4 +606,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Args))
+    run_script(lambda: main(tyro.cli(Args)))

@@ -4,8 +4,10 @@ import dataclasses
 import json
 import os
 import signal
+import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import matplotlib.image
 import numpy as np
@@ -190,6 +192,17 @@ def test_sizes_below_one_and_unwritable_folders_are_refused_before_any_work(tmp_
     with pytest.raises(SystemExit, match=f"^error: --runs-dir {blocker / 'runs'}: {blocker} is a file, not a folder"):
         script.main(script.Args(command="train", runs_dir=blocker / "runs"))
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("command", [
+    ["mountaincar.py", "measure", "--seeds", "0"], ["mujoco_figures.py", "train", "--agents", "bogus"],
+    ["parallel_regime.py", "train", "--num-envs", "0"],
+], ids=["mountaincar", "mujoco_figures", "parallel_regime"])
+def test_a_script_s_refusal_is_its_line_and_exit_code_2(command):
+    script = Path(__file__).parents[1] / "experiments" / command[0]
+    completed = subprocess.run([sys.executable, str(script), *command[1:]], capture_output=True, text=True, timeout=300)
+    assert completed.returncode == 2, completed.stderr[-2000:]
+    assert completed.stderr.startswith("error: ") and completed.stderr.count("\n") == 1, completed.stderr
 
 
 def test_a_damaged_run_file_or_curves_file_is_one_sentence_naming_it(tmp_path, load_experiment):
