@@ -323,10 +323,13 @@ def load_store(results_dir: Path) -> tuple[dict, dict[str, Row]]:
         return {}, {}
     try:
         saved = json.loads(store.read_text())
-        return saved["settings"], {key: Row(**row) for key, row in saved["rows"].items()}
+        settings = saved["settings"]
+        if not all(type(settings.get(field.name)) is int for field in dataclasses.fields(Settings)):
+            raise TypeError(f"its settings {settings} are not whole numbers of seeds, episodes and the base seed")
+        return settings, {key: Row(**row) for key, row in saved["rows"].items()}
     except (ValueError, KeyError, TypeError, AttributeError) as error:  # Truncated, edited, or of another script's version.
         raise ScriptRefusal(f"{store} does not read as this script's store of rows ({type(error).__name__}: {error}); "
-                         "restore it (git checkout, if it is committed) or choose another --results-dir.") from None
+                            "restore it (git checkout, if it is committed) or choose another --results-dir.") from None
 
 
 def run_measure(args: Measure) -> None:
@@ -390,7 +393,7 @@ def write_report(args: Report) -> None:
         raise ScriptRefusal(f"no rows in {args.results_dir / 'mountaincar_rows.json'}; run `measure` first.")
     if settings["seeds"] < 2:
         raise ScriptRefusal(f"{args.results_dir / 'mountaincar_rows.json'} holds rows of 1 seed; the intervals need 2 or more: "
-                         "measure into another --results-dir with --seeds 2 or more.")
+                            "measure into another --results-dir with --seeds 2 or more.")
     seeds = {key: np.asarray(row.seed_means) for key, row in rows.items()}
 
     def improvement(variant: Variant, against: Variant) -> str:

@@ -153,7 +153,7 @@ def train_command(args: Args, env: str, agent: str) -> list[str] | None:
         trained = read_or_exit(folder.config_path, folder.read_config).agent.lane_samplers
         if trained != lane_samplers(args, env):
             raise ScriptRefusal(f"{run_dir} trains the samplers {trained}, not {lane_samplers(args, env)}; "
-                             "select those, or move the folder away.")
+                                "select those, or move the folder away.")
     if folder.is_evaluated():
         return None
     command = [sys.executable, "-m", "cnap_jax.train"]
@@ -379,7 +379,7 @@ def curves_of_run(args: Args, env: str, agent: str) -> dict[str, Curve]:
     trained = LANES if config.agent.lane_samplers else "ppo" if config.agent.kind == "ppo" else config.agent.sampler
     if (config.env, trained) != (env, agent):
         raise ScriptRefusal(f"{folder.path} holds a run of {config.env}, {trained}, not of {env}, {agent} as its name says; "
-                         "move it aside, then run the command again.")
+                            "move it aside, then run the command again.")
     metrics = read_or_exit(folder.metrics_path, folder.read_metrics)
     if not metrics["update"].size:
         return {}
@@ -541,7 +541,7 @@ def read_curves(paths: tuple[Path, ...], selected: list[tuple[str, str]]) -> dic
             reader = csv.DictReader(file)
             if not set(CURVE_COLUMNS) <= set(reader.fieldnames or ()):
                 raise ScriptRefusal(f"--curves {path} is not a report's mujoco_curves.csv: it lacks the columns "
-                                 f"{', '.join(sorted(set(CURVE_COLUMNS) - set(reader.fieldnames or ())))}.")
+                                    f"{', '.join(sorted(set(CURVE_COLUMNS) - set(reader.fieldnames or ())))}.")
             for row in reader:
                 seeds = by_run.setdefault((row["env"], row["agent"]), {})
                 seeds.setdefault(int(row["seed"]), {})[int(row["update"])] = int(row["env_steps"]), float(row["episode_return"])

@@ -231,7 +231,7 @@ def train_brax(args: Args) -> None:
     brax_batch, remainder = divmod(batch, BRAX_SETTINGS["unroll_length"] * BRAX_SETTINGS["num_minibatches"])
     if remainder or brax_batch * BRAX_SETTINGS["num_minibatches"] % args.num_envs:
         raise ScriptRefusal(f"num_envs x unroll_length ({batch}) must split into Brax's 32 minibatches of unrolls of 10 "
-                         "over whole rollouts of every env.")
+                            "over whole rollouts of every env.")
     updates = updates_of(args, env)
     evals = max(d for d in range(1, BRAX_EVALS + 1) if updates % d == 0)
     load_script(EXPERIMENTS.parent / "benchmarks" / "throughput.py").restore_device_put_replicated()

@@ -40,7 +40,8 @@ def test_measure_and_report_refuse_in_one_sentence_before_any_work(tmp_path, loa
     with pytest.raises(SystemExit, match="holds rows of 1 seed; the intervals need 2 or more"):
         script.write_report(script.Report(results_dir=store.parent))
     assert sorted(path.name for path in store.parent.iterdir()) == ["mountaincar_rows.json"]
-    for damaged in (store.read_text()[:40], store.read_text().replace('"device"', '"card"')):  # Cut short; a key of another version.
+    # Cut short; a key of another version; a setting edited into a string.
+    for damaged in (store.read_text()[:40], store.read_text().replace('"device"', '"card"'), store.read_text().replace('"seeds": 1', '"seeds": "1"')):
         store.write_text(damaged)
         with pytest.raises(SystemExit, match=f"^error: {store} does not read as this script's store of rows .*; restore it"):
             script.run_measure(script.Measure(seeds=1, eval_episodes=1, tables=("1",), results_dir=store.parent))
