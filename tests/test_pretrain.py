@@ -16,7 +16,7 @@ from cnap_jax.config import ConfigError
 from cnap_jax.executors import SHIPPED_EXECUTORS
 from cnap_jax.gnn_executor.imitation import PretrainConfig, evaluate, held_out_graphs, summarize
 from cnap_jax.gnn_executor.processor import init_executor
-from cnap_jax.gnn_executor.storage import load_executor, restore_executor, save_executor
+from cnap_jax.gnn_executor.storage import ExecutorLoadError, load_executor, restore_executor, save_executor
 from cnap_jax.gnn_executor.value_iteration import value_iteration
 from cnap_jax.pretrain import command, main
 
@@ -136,6 +136,21 @@ def test_files_that_are_not_an_executor_are_kept_unless_replace_is_given(tmp_pat
     assert capsys.readouterr().err == (f"error: {out} holds checkpoint/ and manifest.json, which do not read as an executor "
                                        "and saving one there would replace; choose another --out, or pass --replace to overwrite them.\n")
     assert (out / "checkpoint" / "model.ckpt").read_text() == "kept" and (out / "manifest.json").read_text() == '{"my": "manifest"}'
+
+
+def test_the_rebuild_command_of_a_corrupt_executor_rebuilds_it(tmp_path, capsys):
+    tiny = [f"--{name.replace('_', '-')}={value}" for name, value in TINY.items()]
+    save_executor(tmp_path / "mine", init_executor(jax.random.key(0), 8),
+                  {"hidden": 8, "command": shlex.join(["python", "-m", "cnap_jax.pretrain", "--graph", "erdos_renyi", *tiny])})
+    for path in (tmp_path / "mine" / "checkpoint").rglob("*"):
+        if path.is_file():
+            path.write_bytes(b"not a checkpoint")
+    with pytest.raises(ExecutorLoadError) as error:
+        load_executor("mine", tmp_path)
+    rebuild = shlex.split(str(error.value).split("`")[1])
+    assert rebuild[:3] == ["python", "-m", "cnap_jax.pretrain"] and rebuild[-1] == "--replace"
+    assert command(rebuild[3:]) == 0, capsys.readouterr().err
+    assert load_executor("mine", tmp_path)[1]["config"]["seed"] == 0
 
 
 def test_invalid_settings_are_refused_in_one_sentence(tmp_path, capsys):

@@ -195,7 +195,7 @@ def test_missing_or_corrupt_executor_says_how_to_rebuild(tmp_path):
     for path in (tmp_path / "garbled" / "checkpoint").rglob("*"):
         if path.is_file():
             path.write_bytes(b"not a checkpoint")
-    rebuild_recorded = rf"`python -m cnap_jax\.pretrain --graph binary --hidden 8 --out x --out {tmp_path / 'garbled'}`\.$"
+    rebuild_recorded = rf"`python -m cnap_jax\.pretrain --graph binary --hidden 8 --out x --out {tmp_path / 'garbled'} --replace`\.$"
     with pytest.raises(ExecutorLoadError, match="missing or corrupt.*" + rebuild_recorded):
         load_executor("garbled", root=tmp_path)
     (tmp_path / "garbled" / "manifest.json").write_text("[]")

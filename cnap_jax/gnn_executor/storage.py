@@ -107,7 +107,9 @@ def restore_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
             command = manifest["command"]
         else:
             command = f"python -m cnap_jax.pretrain --graph {'|'.join(SHIPPED_EXECUTORS)}"
-        return f"{command} --out {directory}"  # Last, so that it wins over an --out of the recorded command.
+        # --out last, so that it wins over an --out of the recorded command; --replace where files are (pretrain keeps them without it).
+        replace = any((directory / held).exists() for held in (CHECKPOINT_DIR, MANIFEST_FILE))
+        return f"{command} --out {directory}" + (" --replace" if replace else "")
 
     try:
         manifest = json.loads((directory / MANIFEST_FILE).read_text())
