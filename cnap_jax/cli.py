@@ -31,7 +31,6 @@ import hashlib
 import importlib.util
 import json
 import os
-import signal
 import sys
 import time
 from pathlib import Path
@@ -43,7 +42,7 @@ import tyro
 from cnap_jax.agents.samplers import SAMPLERS
 from cnap_jax.config import ENVS, MUJOCO_ENVS, ConfigError, PPOConfig, TrainConfig, preset, presets_env
 from cnap_jax.executors import SHIPPED_EXECUTORS
-from cnap_jax.failures import Terminated, check_writable_folder, quiet_library_noise, report, sigterm_raises
+from cnap_jax.failures import Terminated, check_writable_folder, quiet_library_noise, report, sigterm_raises, stopped_by
 from cnap_jax.gnn_executor.storage import ExecutorLoadError
 from cnap_jax.progress import COMPILATION_CACHE_FOLDER, use_compilation_cache
 from cnap_jax.runs.folder import RunFolder
@@ -465,9 +464,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         except (KeyboardInterrupt, Terminated) as stop:
             kept = run_dir is not None and RunFolder(run_dir).has_checkpoint()
-            stopped = "interrupted" if isinstance(stop, KeyboardInterrupt) else "stopped by SIGTERM"
+            stopped, exit_code = stopped_by(stop)
             print(f"{stopped}; " + (f"continue from the newest checkpoint with: {RESUME_COMMAND} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
-            return 128 + (signal.SIGINT if isinstance(stop, KeyboardInterrupt) else signal.SIGTERM)
+            return exit_code
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             if run_dir is not None and RunFolder(run_dir).has_checkpoint():
                 hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {RESUME_COMMAND} {run_dir}"

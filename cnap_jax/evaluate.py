@@ -14,7 +14,6 @@ from cnap_jax.runs import rendering
 rendering.select_gl_backend()
 
 import dataclasses  # noqa: E402
-import signal  # noqa: E402
 import sys  # noqa: E402
 import warnings  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -24,7 +23,15 @@ import tyro  # noqa: E402
 
 from cnap_jax.config import ConfigError  # noqa: E402
 from cnap_jax.envs import make_env  # noqa: E402
-from cnap_jax.failures import Terminated, check_writable_file, exit_process, quiet_library_noise, report, sigterm_raises  # noqa: E402
+from cnap_jax.failures import (  # noqa: E402
+    Terminated,
+    check_writable_file,
+    exit_process,
+    quiet_library_noise,
+    report,
+    sigterm_raises,
+    stopped_by,
+)
 from cnap_jax.gnn_executor.storage import ExecutorLoadError  # noqa: E402
 from cnap_jax.runs.episodes import evaluate_seeds, format_summaries  # noqa: E402
 from cnap_jax.runs.trained import TrainedRun, eval_keys, load_run, record_seed_episode  # noqa: E402
@@ -124,9 +131,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {error}", file=sys.stderr)
             return 3
         except (KeyboardInterrupt, Terminated) as stop:
-            stopped = "interrupted" if isinstance(stop, KeyboardInterrupt) else "stopped by SIGTERM"
+            stopped, exit_code = stopped_by(stop)
             print(f"{stopped}; the evaluation writes nothing but what it prints, and the run folder is as it was.", file=sys.stderr)
-            return 128 + (signal.SIGINT if isinstance(stop, KeyboardInterrupt) else signal.SIGTERM)
+            return exit_code
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             return report(error, args.debug)
     return 0

@@ -158,6 +158,13 @@ def _raise_terminated(signal_number: int, frame: object) -> None:
     raise Terminated
 
 
+def stopped_by(stop: KeyboardInterrupt | Terminated) -> tuple[str, int]:
+    """How a command's last line names its stop, and its exit code: ("interrupted", 130) for Ctrl-C, ("stopped by SIGTERM", 143)."""
+    if isinstance(stop, KeyboardInterrupt):
+        return "interrupted", 128 + signal.SIGINT
+    return "stopped by SIGTERM", 128 + signal.SIGTERM
+
+
 @contextlib.contextmanager
 def sigterm_raises() -> Iterator[None]:
     """SIGTERM raises `Terminated` in the main thread during the block, as Ctrl-C raises KeyboardInterrupt.
@@ -281,7 +288,7 @@ def _one_line_cache_warnings(previous: Callable) -> Callable:
         folder = jax.config.jax_compilation_cache_dir
         if folder and Path(folder).exists() and not Path(folder).is_dir():
             print(f"warning: {message}; the compilation cache {folder} is a file, not a folder, so no program is kept: "
-                  "name a folder (JAX_COMPILATION_CACHE_DIR), or unset it.", file=sys.stderr)
+                  "move that file away, set JAX_COMPILATION_CACHE_DIR to a folder, or pass --no-compilation-cache.", file=sys.stderr)
             return None
         if matched.group(1) == "writing":
             print(f"warning: {message}; the run goes on, and the next one compiles this program again.", file=sys.stderr)

@@ -32,7 +32,7 @@ class PlotArgs:
     run_dirs: tyro.conf.Positional[tuple[Path, ...]]
     """Run folders written by python -m cnap_jax.train."""
     out: Path = Path("learning_curves.png")
-    """PNG to write."""
+    """The figure to write; its extension names the format (png, pdf, svg, ...)."""
     metric: str = "train/episode_return"
     """Column of metrics.csv to draw, e.g. train/episode_return or loss/value."""
     labels: tuple[str, ...] | None = None
@@ -73,8 +73,10 @@ def curves_from_runs(
         metrics = read_run_file(folder.metrics_path, folder.read_metrics)
         if not metrics["update"].size:
             raise ValueError(f"{run_dir}/{folder.metrics_path.name} holds no logged update yet.")
+        if metric == "update":
+            raise ValueError("--metric update is the update's number, not a metric; choose a column such as train/episode_return.")
         for column in (metric, "train/env_steps"):
-            if column == "update" or column not in metrics:
+            if column not in metrics:
                 raise ValueError(f"{run_dir}/{folder.metrics_path.name} has no column {column!r}.")
         if labels is not None:
             label = labels[index]

@@ -14,7 +14,6 @@ import json
 import math
 import platform
 import shlex
-import signal
 import sys
 import time
 from pathlib import Path
@@ -26,7 +25,15 @@ import numpy as np
 import tyro
 
 from cnap_jax.config import ConfigError
-from cnap_jax.failures import Terminated, check_writable_folder, exit_process, quiet_library_noise, report, sigterm_raises
+from cnap_jax.failures import (
+    Terminated,
+    check_writable_folder,
+    exit_process,
+    quiet_library_noise,
+    report,
+    sigterm_raises,
+    stopped_by,
+)
 from cnap_jax.gnn_executor.imitation import HELD_OUT_KEY, PretrainConfig, evaluate, held_out_graphs, summarize, train
 from cnap_jax.gnn_executor.storage import CHECKPOINT_DIR, MANIFEST_FILE, ExecutorLoadError, restore_executor, save_executor
 
@@ -41,8 +48,8 @@ def main(config: PretrainConfig) -> dict:
     params, losses = train(config)
     train_seconds = time.perf_counter() - start
     if not (math.isfinite(losses[-1]) and all(bool(np.isfinite(leaf).all()) for leaf in jax.tree.leaves(params))):
-        raise Diverged(f"the pretraining diverged (last mean loss {losses[-1]:.4g}); nothing was saved to {config.out_dir}. "
-                       "Lower --learning-rate or --input-noise.")
+        raise Diverged(f"the pretraining diverged (last mean loss {losses[-1]:.4g}), so nothing was saved to {config.out_dir}; "
+                       "lower --learning-rate or --input-noise.")
     metrics = summarize(evaluate(params, held_out_graphs(config), config.vi_steps, config.vi_tolerance))
     manifest = {
         "graph_type": config.graph,
@@ -100,8 +107,8 @@ def check_output_folder(directory: Path) -> None:
     except ExecutorLoadError:
         held = [name for name in (CHECKPOINT_DIR + "/", MANIFEST_FILE) if (directory / name.rstrip("/")).exists()]
         if held:
-            raise ConfigError(f"{directory} holds {' and '.join(held)}, which do not read as an executor and saving one "
-                              "there would replace; choose another --out, or pass --replace to overwrite them.") from None
+            raise ConfigError(f"{directory} holds {' and '.join(held)}, which do not read as an executor and would be overwritten "
+                              "by saving one there; choose another --out, or pass --replace to overwrite them.") from None
         return
     raise ConfigError(f"{directory} already holds an executor, which the runs trained with it read; "
                       "choose another --out, or pass --replace (those runs will then refuse to resume or evaluate).")
@@ -148,13 +155,13 @@ def command(argv: list[str] | None = None) -> int:
             return 3
         except (KeyboardInterrupt, Terminated) as stop:
             # A signal held back by save_executor's renames arrives once the new executor is in place.
-            stopped = "interrupted" if isinstance(stop, KeyboardInterrupt) else "stopped by SIGTERM"
+            stopped, exit_code = stopped_by(stop)
             if _manifest_text(config.out_dir) != manifest_before:
                 print(f"{stopped} after the executor was saved to {config.out_dir}.", file=sys.stderr)
             else:
                 kept = " (the executor there is unchanged)" if manifest_before is not None else ""
                 print(f"{stopped}; no executor was saved to {config.out_dir}{kept}.", file=sys.stderr)
-            return 128 + (signal.SIGINT if isinstance(stop, KeyboardInterrupt) else signal.SIGTERM)
+            return exit_code
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
             return report(error, debug=False)
     return 0

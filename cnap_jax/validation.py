@@ -47,7 +47,8 @@ def validate(config: TrainConfig) -> None:
         *_ppo_checks(config.ppo),
         (config.normalization.clip > 0, f"normalization.clip must be positive; got {config.normalization.clip}."),
         (config.num_seeds >= 1, f"num_seeds must be positive; got {config.num_seeds}."),
-        (-(2**63) <= config.seed < 2**63, f"seed must fit in 64 bits (-2**63 to 2**63 - 1), which PRNG keys take; got {config.seed}."),
+        # PRNGKey keeps a seed's low 32 bits (64-bit jax is off): seeds 0 and 2**32 would train the same keys.
+        (-(2**31) <= config.seed < 2**31, f"seed must lie in [-2**31, 2**31), where every seed draws other keys; got {config.seed}."),
         (config.eval_episodes >= 1, f"eval_episodes must be positive; got {config.eval_episodes}."),
     ]
     for ok, message in checks:

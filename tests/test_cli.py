@@ -136,6 +136,21 @@ def test_a_run_killed_before_its_first_checkpoint_is_started_anew_under_its_name
     assert len((run_dir / "processes.jsonl").read_text().splitlines()) == 1, "the killed process's line went with it"
 
 
+def test_a_run_killed_as_it_began_is_started_anew_under_its_name(tmp_path, capsys):
+    """Killed where SIGKILL can come: after the run opened its log and TensorBoard, before update 0's checkpoint."""
+    kill = (
+        "import os, sys; from cnap_jax import cli; from cnap_jax.runs import training_run; "
+        "training_run._initial_states = lambda *args: os._exit(137); "
+        f"cli.main({[*TINY_ARGS, '--out', str(tmp_path), '--name', 'run']!r})"
+    )
+    assert subprocess.run([sys.executable, "-c", kill], capture_output=True, timeout=600).returncode == 137
+    run_dir = tmp_path / "run"
+    assert {"config.json", "metrics.csv", "tensorboard"} <= {path.name for path in run_dir.iterdir()}
+    capsys.readouterr()
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path), "--name", "run"]) == 0
+    assert f"note: {run_dir} holds a run that stopped before its first checkpoint; it is started anew." in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("foreign", ["another program's config", "other files beside"])
 def test_a_new_run_refuses_a_folder_of_other_files_that_holds_a_config_json(tmp_path, reference_run, capsys, foreign):
     run_dir = tmp_path / "run"

@@ -202,7 +202,7 @@ def test_a_compilation_cache_that_is_a_file_is_named_as_such(tmp_path, capsys):
     finally:
         jax.config.update("jax_compilation_cache_dir", previous)
     assert capsys.readouterr().err == (f"warning: {message}; the compilation cache {cache} is a file, not a folder, so no program "
-                                       "is kept: name a folder (JAX_COMPILATION_CACHE_DIR), or unset it.\n")
+                                       "is kept: move that file away, set JAX_COMPILATION_CACHE_DIR to a folder, or pass --no-compilation-cache.\n")
 
 
 def test_a_metrics_log_that_cannot_open_closes_the_checkpointer_and_is_one_sentence(tmp_path, capsys, monkeypatch):

@@ -113,7 +113,7 @@ def test_plot_refuses_a_format_it_cannot_write_and_metrics_it_cannot_draw(refere
     assert capsys.readouterr().err.startswith(f"error: --out {tmp_path / 'curves'} has no extension, which names no format it writes (")
     out = tmp_path / "curves.png"
     assert plot.main([str(reference_run.run_dir), "--out", str(out), "--metric", "update"]) == 2
-    assert capsys.readouterr().err == f"error: {reference_run.run_dir}/metrics.csv has no column 'update'.\n"
+    assert capsys.readouterr().err == "error: --metric update is the update's number, not a metric; choose a column such as train/episode_return.\n"
     no_steps = tmp_path / "no_steps"
     shutil.copytree(reference_run.run_dir, no_steps)
     metrics = no_steps / "metrics.csv"

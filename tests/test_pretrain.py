@@ -134,7 +134,7 @@ def test_files_that_are_not_an_executor_are_kept_unless_replace_is_given(tmp_pat
     (out / "manifest.json").write_text('{"my": "manifest"}')
     assert command(["--out", str(out)]) == 2
     assert capsys.readouterr().err == (f"error: {out} holds checkpoint/ and manifest.json, which do not read as an executor "
-                                       "and saving one there would replace; choose another --out, or pass --replace to overwrite them.\n")
+                                       "and would be overwritten by saving one there; choose another --out, or pass --replace to overwrite them.\n")
     assert (out / "checkpoint" / "model.ckpt").read_text() == "kept" and (out / "manifest.json").read_text() == '{"my": "manifest"}'
 
 
@@ -173,7 +173,7 @@ def test_a_diverged_pretraining_saves_nothing_and_keeps_the_executor_it_was_to_r
     shutil.copytree(root / "erdos_renyi", out)
     monkeypatch.setattr("cnap_jax.pretrain.train", lambda config: (jax.tree.map(lambda leaf: leaf * np.nan, restore_executor("erdos_renyi", root)[0]), [np.nan]))
     assert command(["--out", str(out), "--replace"]) == 3
-    assert capsys.readouterr().err == f"error: the pretraining diverged (last mean loss nan); nothing was saved to {out}. Lower --learning-rate or --input-noise.\n"
+    assert capsys.readouterr().err == f"error: the pretraining diverged (last mean loss nan), so nothing was saved to {out}; lower --learning-rate or --input-noise.\n"
     assert load_executor("erdos_renyi", tmp_path)[1] == manifest
 
 

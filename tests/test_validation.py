@@ -33,7 +33,7 @@ def with_ppo(**changes):
         (lambda: with_ppo(gamma=1.5), "ppo.gamma"),
         (lambda: dataclasses.replace(preset("mountaincar"), env="cartpole"), "env"),
         (lambda: dataclasses.replace(preset("mountaincar"), num_seeds=0), "num_seeds"),
-        (lambda: dataclasses.replace(preset("mountaincar"), seed=2**63), "seed"),
+        (lambda: dataclasses.replace(preset("mountaincar"), seed=2**31), "seed"),
         *[(lambda change=change: with_agent(**change), "agent." + next(iter(change))) for change in (
             {"transition_hidden_size": 0}, {"pretrain_epochs": -1}, {"transition_hinge": float("nan")},
             {"transition_sigma": float("inf")}, {"gumbel_temperature": 0.0}, {"expand_all_limit": -5})],

@@ -14,8 +14,8 @@ from matplotlib.figure import Figure
 
 from cnap_jax.executors import SHIPPED_EXECUTORS
 
-FIGURE_FORMATS = tuple(FigureCanvasAgg.filetypes)
-"""The extensions `plot_learning_curves` can write (matplotlib's: png, pdf, svg, ...)."""
+FIGURE_FORMATS = tuple(name for name in FigureCanvasAgg.filetypes if name != "pgf")
+"""The extensions `plot_learning_curves` can write: matplotlib's (png, pdf, svg, ...), but pgf, which needs a LaTeX install."""
 
 
 def plot_learning_curves(

@@ -29,7 +29,7 @@ from cnap_jax.runs.episodes import summarize
 from cnap_jax.runs.provenance import machine
 from cnap_jax.runs.run_lock import LOCK_FILE, hold_run_folder
 from cnap_jax.training.checkpoints import CHECKPOINT_DIR, CheckpointError, config_from_json, config_to_json, has_checkpoint
-from cnap_jax.training.metrics_log import METRICS_FILE, TENSORBOARD_DIR, read_metrics
+from cnap_jax.training.metrics_log import METRICS_FILE, TENSORBOARD_DIR, WANDB_DIR, read_metrics
 
 
 def read_run_file(path: Path, read: Callable[[], Any]) -> Any:
@@ -92,13 +92,18 @@ class RunFolder:
 
     def stopped_before_first_checkpoint(self) -> bool:
         """Whether the folder holds a run that stopped before anything worth keeping: a config.json of this package, no
-        complete checkpoint, metrics, evaluation or final parameters, and nothing a run does not write before them (a
-        folder of other files, or another program's config.json, is not such a run)."""
+        complete checkpoint, logged update, evaluation or final parameters, and nothing a run does not write before them
+        (a folder of other files, or another program's config.json, is not such a run)."""
         if not self.config_path.exists() or self.has_checkpoint() or any(
-            path.exists() for path in (self.metrics_path, self.eval_path, self.params_path)
+            path.exists() for path in (self.eval_path, self.params_path)
         ):
             return False
-        started_run_names = {self.config_path.name, self.processes_path.name, LOCK_FILE, CHECKPOINT_DIR, TENSORBOARD_DIR}
+        # The log is opened, empty, before update 0's checkpoint; a row in it is an update trained.
+        if self.metrics_path.exists() and len(self.metrics_path.read_text().splitlines()) > 1:
+            return False
+        started_run_names = {
+            self.config_path.name, self.processes_path.name, LOCK_FILE, CHECKPOINT_DIR, TENSORBOARD_DIR, METRICS_FILE, WANDB_DIR,
+        }
         if any(path.name not in started_run_names for path in self.path.iterdir()):
             return False
         try:
@@ -140,7 +145,7 @@ class RunFolder:
 
         Raises:
           OSError, ValueError: config.json is missing or does not read as JSON.
-          CheckpointError: it names a field this version does not know.
+          CheckpointError: it is not an object of this version's fields, or a value is not of its field's type.
         """
         return config_from_json(json.loads(self.config_path.read_text()))
 

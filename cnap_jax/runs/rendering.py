@@ -205,7 +205,7 @@ def frame_strip(frames: np.ndarray, count: int = 8, episode_return: float | None
 
 
 def write_frame_strip(frames: np.ndarray, path: Path, count: int = 8, episode_return: float | None = None) -> np.ndarray:
-    """Writes `frame_strip(frames, count, episode_return)` as a PNG and returns it."""
+    """Writes `frame_strip(frames, count, episode_return)` in the format of `path`'s extension (`FRAME_STRIP_FORMATS`) and returns it."""
     strip = frame_strip(frames, count, episode_return)
     matplotlib.image.imsave(path, strip)
     return strip

@@ -119,7 +119,7 @@ def config_from_json(data: dict, cls: type = TrainConfig) -> Any:
         if dataclasses.is_dataclass(hints[name]):
             return config_from_json(value, hints[name])
         if not _has_type(value, hints[name]):
-            raise CheckpointError(f"the saved configuration's {name} is {value!r}, not of its type {hints[name]}.")
+            raise CheckpointError(f"the saved configuration's {name} is {value!r}, not of its type {getattr(hints[name], '__name__', hints[name])}")
         return tuple(value) if isinstance(value, list) else value  # JSON has no tuples; configs hash.
 
     return cls(**{name: field_value(name, value) for name, value in data.items()})

@@ -26,6 +26,8 @@ from cnap_jax.failures import WriteFailed, write_atomically
 
 METRICS_FILE = "metrics.csv"
 TENSORBOARD_DIR = "tensorboard"
+WANDB_DIR = "wandb"
+"""What Weights & Biases writes in the run folder (`dir=` the run folder)."""
 
 
 def _complete_lines(path: Path) -> list[str]:
