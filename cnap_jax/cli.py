@@ -408,6 +408,9 @@ def _check_arguments_here(args: TrainArgs) -> Path:
             raise ConfigError(f"{flag} must be positive; got {value}.")
     if args.name is not None and (Path(args.name).is_absolute() or ".." in Path(args.name).parts or not args.name.strip("/.")):
         raise ConfigError(f"--name names a folder under --out; got {args.name!r}, which leaves it or is empty.")
+    name_max = os.pathconf("/", "PC_NAME_MAX")
+    if args.name is not None and (longest := max(len(part.encode()) for part in Path(args.name).parts)) > name_max:
+        raise ConfigError(f"--name's folder names may have at most {name_max} bytes here; got one of {longest} bytes.")
     if args.time_limit is not None and not args.time_limit > 0:
         raise ConfigError(f"time_limit must be a positive number of seconds; got {args.time_limit}.")
     if args.resume is not None:
@@ -447,6 +450,14 @@ def agreed_run_dir(args: TrainArgs, run_dir: Path) -> Path:
     return Path(gathered[0][1])
 
 
+def _keeps_checkpoints(run_dir: Path | None) -> bool:
+    """Whether the failed command's run folder holds a checkpoint to resume from; False where the path itself fails (too long, say)."""
+    try:
+        return run_dir is not None and RunFolder(run_dir).has_checkpoint()
+    except OSError:
+        return False
+
+
 def main(argv: list[str] | None = None) -> int:
     args = tyro.cli(TrainArgs, args=argv, prog="python -m cnap_jax.train")
     initialize_distributed()
@@ -463,12 +474,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {error}", file=sys.stderr)
             return 2
         except (KeyboardInterrupt, Terminated) as stop:
-            kept = run_dir is not None and RunFolder(run_dir).has_checkpoint()
+            kept = _keeps_checkpoints(run_dir)
             stopped, exit_code = stopped_by(stop)
             print(f"{stopped}; " + (f"continue from the newest checkpoint with: {RESUME_COMMAND} {run_dir}" if kept else "nothing was kept."), file=sys.stderr)
             return exit_code
         except Exception as error:  # noqa: BLE001 - report() re-raises what it cannot put in a sentence.
-            if run_dir is not None and RunFolder(run_dir).has_checkpoint():
+            if _keeps_checkpoints(run_dir):
                 hint = f"The run folder keeps its checkpoints; once that is fixed, continue with: {RESUME_COMMAND} {run_dir}"
             else:
                 hint = "Nothing of the run was kept; once that is fixed, run the command again."

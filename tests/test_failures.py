@@ -138,6 +138,14 @@ def test_settings_given_beside_resume_alone_are_refused_not_ignored(tmp_path, ca
                                        "or add --env to check them against the run's.\n")
 
 
+def test_a_name_too_long_for_the_file_system_is_refused_before_any_folder_is_made(tmp_path, capsys):
+    assert cli.main([*TINY_ARGS, "--out", str(tmp_path / "runs"), "--name", "n" * 300]) == 2
+    assert capsys.readouterr().err.startswith("error: --name's folder names may have at most ")
+    assert not (tmp_path / "runs").exists()
+    assert cli.main(["--resume", str(tmp_path / ("n" * 300))]) == 1
+    assert capsys.readouterr().err.endswith("File name too long. Nothing of the run was kept; once that is fixed, run the command again.\n")
+
+
 @pytest.mark.parametrize("with_env", [False, True], ids=["alone", "with-env"])
 def test_a_new_runs_folder_flags_beside_resume_are_refused_not_ignored(tmp_path, capsys, with_env):
     settings = TINY_ARGS if with_env else []
