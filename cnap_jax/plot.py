@@ -65,6 +65,8 @@ def curves_from_runs(
     envs: list[str] = []
     if not run_dirs:
         raise ValueError("give at least one run folder.")
+    if metric == "update":
+        raise ValueError("--metric update is the update's number, not a metric; choose a column such as train/episode_return.")
     if len({Path(run_dir).resolve() for run_dir in run_dirs}) < len(run_dirs):
         raise ValueError("a run folder is given twice; its seeds would count twice.")
     for index, run_dir in enumerate(run_dirs):
@@ -73,8 +75,6 @@ def curves_from_runs(
         metrics = read_run_file(folder.metrics_path, folder.read_metrics)
         if not metrics["update"].size:
             raise ValueError(f"{run_dir}/{folder.metrics_path.name} holds no logged update yet.")
-        if metric == "update":
-            raise ValueError("--metric update is the update's number, not a metric; choose a column such as train/episode_return.")
         for column in (metric, "train/env_steps"):
             if column not in metrics:
                 raise ValueError(f"{run_dir}/{folder.metrics_path.name} has no column {column!r}.")

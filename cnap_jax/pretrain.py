@@ -35,7 +35,7 @@ from cnap_jax.failures import (
     stopped_by,
 )
 from cnap_jax.gnn_executor.imitation import HELD_OUT_KEY, PretrainConfig, evaluate, held_out_graphs, summarize, train
-from cnap_jax.gnn_executor.storage import CHECKPOINT_DIR, MANIFEST_FILE, ExecutorLoadError, restore_executor, save_executor
+from cnap_jax.gnn_executor.storage import MANIFEST_FILE, ExecutorLoadError, executor_files, restore_executor, save_executor
 
 
 class Diverged(RuntimeError):
@@ -105,8 +105,7 @@ def check_output_folder(directory: Path) -> None:
     try:
         restore_executor(directory.name, directory.parent)
     except ExecutorLoadError:
-        held = [name for name in (CHECKPOINT_DIR + "/", MANIFEST_FILE) if (directory / name.rstrip("/")).exists()]
-        if held:
+        if held := executor_files(directory):
             raise ConfigError(f"{directory} holds {' and '.join(held)}, which do not read as an executor and would be overwritten "
                               "by saving one there; choose another --out, or pass --replace to overwrite them.") from None
         return

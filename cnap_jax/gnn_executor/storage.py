@@ -46,6 +46,11 @@ def params_sha256(params: Any) -> str:
     return digest.hexdigest()
 
 
+def executor_files(directory: Path) -> list[str]:
+    """What of an executor's files `directory` holds, readable or not: `checkpoint/` and `manifest.json`, as named in messages."""
+    return [name for name, path in ((f"{CHECKPOINT_DIR}/", CHECKPOINT_DIR), (MANIFEST_FILE, MANIFEST_FILE)) if (directory / path).exists()]
+
+
 def save_executor(directory: Path, executor_params: Any, manifest: dict) -> dict:
     """Writes an orbax checkpoint of the Executor's variables and a JSON manifest, replacing both at once.
 
@@ -108,8 +113,7 @@ def restore_executor(name: str, root: Path | None = None) -> tuple[Any, dict]:
         else:
             command = f"python -m cnap_jax.pretrain --graph {'|'.join(SHIPPED_EXECUTORS)}"
         # --out last, so that it wins over an --out of the recorded command; --replace where files are (pretrain keeps them without it).
-        replace = any((directory / held).exists() for held in (CHECKPOINT_DIR, MANIFEST_FILE))
-        return f"{command} --out {directory}" + (" --replace" if replace else "")
+        return f"{command} --out {directory}" + (" --replace" if executor_files(directory) else "")
 
     try:
         manifest = json.loads((directory / MANIFEST_FILE).read_text())

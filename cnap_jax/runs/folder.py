@@ -108,7 +108,7 @@ class RunFolder:
             return False
         try:
             self.read_config()
-        except (OSError, ValueError, TypeError, AttributeError, CheckpointError):
+        except (OSError, ValueError, CheckpointError):  # read_config's failures: not this package's config.
             return False
         return True
 
